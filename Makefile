@@ -1,0 +1,24 @@
+# Set-up is automatic: `make demo` and `make test` create .venv (python3 -m venv) and install the
+# package with its dev extras when pyproject.toml changed since the last install.
+VENV := .venv
+PYTHON := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+SAMPLE := assets/samples/tartanair_oldtown_001116
+
+# The main job (one line, easy to change).
+DEMO = $(VENV)/bin/ivf infer --left $(SAMPLE)/left.png --right $(SAMPLE)/right.png --factor 2 --color gray --gt $(SAMPLE)/disp.npy --model sgbm --out out/demo
+
+.PHONY: demo test
+
+demo: $(STAMP)
+	$(DEMO)
+
+test: $(STAMP)
+	$(PYTHON) -m pytest -q
+
+$(PYTHON):
+	python3 -m venv $(VENV)
+
+$(STAMP): pyproject.toml | $(PYTHON)
+	$(PYTHON) -m pip install -e ".[dev]"
+	touch $(STAMP)

@@ -1,0 +1,307 @@
+"""State the app keeps between requests: loaded models, a result cache keyed by (pair, degradation, model,
+iterations, ...), the runs that pixel clicks are answered from, and the lock that allows one heavy run at a time.
+"""
+from __future__ import annotations
+
+import hashlib
+import threading
+import time
+import uuid
+from collections import OrderedDict
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from ivf.degradation import COLOR_MODES, Degradation
+from ivf.errors import UserError
+
+MODEL_NAMES = ("sgbm", "ivf", "igev", "mc", "mc+a")
+NETWORKS = ("ivf", "igev", "mc", "mc+a")
+MAX_ITERS = 64
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """What the page asks for. factor/color/blur/noise/jpeg: the simulated degradation of the right view
+    (ignored when the right view given is already smaller or grey: then it is inferred). iters: refinement
+    iterations of the networks; phase2_start: IVF's first phase-2 iteration (None = the model's default);
+    probe: (x, y) pixel of the cost probe in left-image pixels (None = image centre); probe_cases: also build
+    the ideal / asymmetric / degraded-symmetric cost volumes (three extra volume passes per network)."""
+
+    models: tuple[str, ...] = ("sgbm",)
+    factor: float = 1.0
+    color: str = "rgb"
+    blur_sigma: float = 0.0
+    noise_sigma: float = 0.0
+    jpeg_quality: int | None = None
+    iters: int = 16
+    phase2_start: int | None = None
+    probe: tuple[int, int] | None = None
+    probe_cases: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.models:
+            raise UserError("select at least one model")
+        unknown = [m for m in self.models if m not in MODEL_NAMES]
+        if unknown:
+            raise UserError(f"unknown model(s) {', '.join(unknown)}: choose among {', '.join(MODEL_NAMES)}")
+        if len(set(self.models)) != len(self.models):
+            raise UserError("a model is selected twice")
+        if not 1 <= int(self.iters) <= MAX_ITERS:
+            raise UserError(f"iterations must be in 1..{MAX_ITERS}, got {self.iters}")
+        if self.phase2_start is not None and not 1 <= int(self.phase2_start) <= MAX_ITERS + 1:
+            raise UserError(f"phase-2 start must be in 1..{MAX_ITERS + 1}, got {self.phase2_start}")
+        if self.color not in COLOR_MODES:
+            raise UserError(f"unknown colour mode {self.color!r}: choose one of {', '.join(COLOR_MODES)}")
+        self.degradation()  # validates factor, sigmas and JPEG quality
+
+    def degradation(self) -> Degradation:
+        """The simulator spec for the right view."""
+        return Degradation(factor=float(self.factor), color=self.color, blur_sigma=float(self.blur_sigma),
+                           noise_sigma=float(self.noise_sigma),
+                           jpeg_quality=None if not self.jpeg_quality else int(self.jpeg_quality))
+
+    def ordered_models(self) -> tuple[str, ...]:
+        """SGBM first (its disparity streams within a second), then the networks in MODEL_NAMES order."""
+        return tuple(m for m in MODEL_NAMES if m in self.models)
+
+
+@dataclass
+class Pair:
+    """A loaded stereo pair. left: H,W,3 uint8; right: the right view as given (may be smaller/grey);
+    gt: H,W float32 px (NaN = unknown) or None; calib: ivf.io.Calibration at the left's size or None;
+    notices: what was changed on loading (downscaled, ...); key: content hash for the cache."""
+
+    name: str
+    left: np.ndarray
+    right: np.ndarray
+    gt: np.ndarray | None = None
+    calib: Any = None
+    notices: list[str] = field(default_factory=list)
+    licence: str = ""
+    key: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.key:
+            h = hashlib.sha1()
+            for a in (self.left, self.right, self.gt):
+                if a is not None:
+                    h.update(str(a.shape).encode())
+                    h.update(np.ascontiguousarray(a).tobytes())
+            h.update(repr(self.calib).encode())
+            self.key = h.hexdigest()[:16]
+
+    @property
+    def is_asymmetric(self) -> bool:
+        """True when the right view given is already smaller than the left or grey (real asymmetric rig)."""
+        from ivf.degradation import infer_degradation
+
+        return not infer_degradation(self.left.shape[:2], self.right).is_identity
+
+
+@dataclass
+class ModelResult:
+    """One model's output on one prepared pair (what the cache holds).
+
+    disparity: H,W float32 px; records: the trace (IterationRecords, CPU); prediction: the Prediction (its
+    volumes answer cost_at); case_volumes: {"ideal"|"asym"|"degraded": {"cor"|"cat": 1,D,h,w logits}} or {};
+    seconds: forward time; label: where the weights came from ("random weights" is said plainly)."""
+
+    model: str
+    disparity: np.ndarray
+    records: list = field(default_factory=list)
+    prediction: Any = None
+    case_volumes: dict = field(default_factory=dict)
+    seconds: float = 0.0
+    case_seconds: float = 0.0
+    label: str = ""
+
+
+class ResultCache:
+    """LRU of ModelResults keyed by a hashable tuple; `max_entries` bounds memory (traces are large)."""
+
+    def __init__(self, max_entries: int = 24) -> None:
+        if max_entries < 1:
+            raise ValueError("max_entries must be >= 1")
+        self.max_entries = max_entries
+        self._items: OrderedDict[tuple, ModelResult] = OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, key: tuple) -> ModelResult | None:
+        with self._lock:
+            item = self._items.get(key)
+            if item is None:
+                self.misses += 1
+                return None
+            self._items.move_to_end(key)
+            self.hits += 1
+            return item
+
+    def put(self, key: tuple, value: ModelResult) -> None:
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self.max_entries:
+                self._items.popitem(last=False)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+@dataclass
+class RunState:
+    """What a finished (or running) run keeps for pixel clicks and downloads."""
+
+    run_id: str
+    pair: Pair
+    settings: RunSettings
+    right_given: np.ndarray
+    spec: Degradation
+    results: dict[str, ModelResult] = field(default_factory=dict)
+    out_dir: Path | None = None
+    rrd_path: Path | None = None
+
+
+def default_model_factory(name: str, *, checkpoint=None, device: str = "cpu", size: str = "small",
+                          precision: str = "fp32", **overrides):
+    """ivf.models.load, imported only when a model is first needed (keeps the app's import light)."""
+    import ivf.models
+
+    return ivf.models.load(name, checkpoint=checkpoint, device=device, size=size, precision=precision, **overrides)
+
+
+class Session:
+    """Process-wide app state. model_factory(name, checkpoint=, device=, size=, precision=, **overrides)."""
+
+    def __init__(self, out_dir: str | Path, *, device: str = "cpu", size: str = "small", precision: str = "fp32",
+                 checkpoints: dict[str, Path] | None = None, viewer_url: str | None = None,
+                 model_factory: Callable[..., Any] = default_model_factory, cache_entries: int = 24,
+                 max_pixels: int = 640_000, max_upload_bytes: int = 25 * 2**20, keep_runs: int = 32) -> None:
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.device, self.size, self.precision = device, size, precision
+        self.checkpoints = dict(checkpoints or {})
+        self.viewer_url = viewer_url
+        self.model_factory = model_factory
+        self.cache = ResultCache(cache_entries)
+        self.max_pixels = int(max_pixels)
+        self.max_upload_bytes = int(max_upload_bytes)
+        self.keep_runs = keep_runs
+        self.viser = None  # app.viser_view.ViserView when the 3D view is on
+        self._models: dict[tuple, Any] = {}
+        self._labels: dict[tuple, str] = {}
+        self._heavy = threading.Lock()
+        self._model_lock = threading.RLock()  # preload thread and runs build models one at a time
+        self._runs: OrderedDict[str, RunState] = OrderedDict()
+        self.forward_calls = 0  # counts real model runs (tests check the cache with it)
+
+    # -- one heavy run at a time
+    @contextmanager
+    def heavy(self, timeout_s: float = 600.0) -> Iterator[None]:
+        """Hold the lock that serialises model runs (the Gradio queue already does so for page events)."""
+        if not self._heavy.acquire(timeout=timeout_s):
+            raise UserError("another run is still busy; try again when it has finished")
+        try:
+            yield
+        finally:
+            self._heavy.release()
+
+    # -- models
+    def checkpoint_for(self, name: str):
+        """The checkpoint a model runs with: --checkpoint NAME=PATH, else the shipped one, else None."""
+        if name in self.checkpoints:
+            return self.checkpoints[name]
+        if name == "sgbm":
+            return None
+        try:
+            import ivf.models
+
+            return ivf.models.default_checkpoint(name, self.size)
+        except ImportError:
+            return None
+
+    def model(self, name: str, *, phase2_start: int | None = None) -> tuple[Any, str]:
+        """(model, label) built once per (name, checkpoint, phase2_start); a bad checkpoint -> UserError."""
+        ckpt = self.checkpoint_for(name)
+        overrides = {"phase2_start": int(phase2_start)} if (name == "ivf" and phase2_start) else {}
+        key = (name, str(ckpt), tuple(sorted(overrides.items())))
+        with self._model_lock:
+            return self._build(name, ckpt, key, overrides)
+
+    def _build(self, name: str, ckpt, key: tuple, overrides: dict) -> tuple[Any, str]:
+        if key not in self._models:
+            try:
+                model = self.model_factory(name, checkpoint=ckpt, device=self.device, size=self.size,
+                                           precision=self.precision, **overrides)
+            except UserError:
+                raise
+            except ImportError as exc:
+                raise UserError(f"model {name!r} is not available in this installation ({exc})") from exc
+            except (RuntimeError, KeyError, ValueError, OSError, EOFError, TypeError) as exc:
+                where = f"checkpoint {ckpt}" if ckpt else "the model"
+                raise UserError(f"{where} does not fit {name!r}: {str(exc).splitlines()[0][:300]}; "
+                                f"give a checkpoint trained for {name} ({self.size})") from exc
+            if hasattr(model, "eval"):
+                model.eval()
+            self._models[key] = model
+            if name == "sgbm":
+                self._labels[key] = "OpenCV SGBM (no weights)"
+            elif ckpt is None:
+                self._labels[key] = "RANDOM WEIGHTS (no checkpoint shipped) — output is meaningless"
+            else:
+                self._labels[key] = f"weights: {Path(str(ckpt)).name}"
+        return self._models[key], self._labels[key]
+
+    def preload(self, names, *, phase2_start: int | None = None) -> threading.Thread:
+        """Build models in a background thread (construction takes seconds) so the first Run does not wait."""
+        def work() -> None:
+            for name in names:
+                try:
+                    self.model(name, phase2_start=phase2_start)
+                except Exception:  # the Run that needs it will report the error visibly
+                    pass
+
+        thread = threading.Thread(target=work, daemon=True, name="ivf-preload")
+        thread.start()
+        return thread
+
+    def set_checkpoint(self, name: str, path: str | Path | None) -> None:
+        """Use `path` for model `name` from now on (None = back to the default); drops cached results."""
+        if name not in MODEL_NAMES or name == "sgbm":
+            raise UserError(f"a checkpoint can be given for {', '.join(NETWORKS)}, not {name!r}")
+        if path is None:
+            self.checkpoints.pop(name, None)
+        else:
+            self.checkpoints[name] = Path(path)
+        self.cache.clear()
+
+    def cache_key(self, pair: Pair, spec: Degradation, model: str, settings: RunSettings) -> tuple:
+        iters = 0 if model == "sgbm" else int(settings.iters)
+        p2 = settings.phase2_start if model == "ivf" else None
+        return (pair.key, spec, model, iters, p2, str(self.checkpoint_for(model)), self.precision)
+
+    # -- runs
+    def new_run(self, pair: Pair, settings: RunSettings, right_given: np.ndarray, spec: Degradation) -> RunState:
+        run_id = time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
+        out = self.out_dir / run_id
+        out.mkdir(parents=True, exist_ok=True)
+        state = RunState(run_id=run_id, pair=pair, settings=settings, right_given=right_given, spec=spec,
+                         out_dir=out, rrd_path=out / f"{run_id}.rrd")
+        self._runs[run_id] = state
+        while len(self._runs) > self.keep_runs:
+            self._runs.popitem(last=False)
+        return state
+
+    def run(self, run_id: str | None) -> RunState:
+        if not run_id or run_id not in self._runs:
+            raise UserError("no finished run to probe: press Run first (old runs are forgotten after a while)")
+        return self._runs[run_id]

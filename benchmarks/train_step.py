@@ -1,0 +1,85 @@
+"""Seconds per training step (forward + backward + AdamW) of the small models, with the full-size IGEV
+step timed in the same run as the reference ratio (the host's speed drifts: compare within one run).
+
+    python benchmarks/train_step.py [--batch 4] [--crop 192 256] [--iters 8] [--precision bf16] [--rounds 3]
+
+Models are stepped round-robin so drift hits every model alike; the median of the rounds is printed.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from ivf.losses import model_loss
+from ivf.models import load
+
+
+def freeze_bn(model: torch.nn.Module) -> None:
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.eval()
+
+
+def make_step(name: str, size: str, batch: int, crop: tuple[int, int], iters: int, precision: str):
+    model = load(name, size=size)
+    model.train()
+    freeze_bn(model)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=1e-5, eps=1e-8, foreach=True)
+    h, w = crop
+    g = torch.Generator().manual_seed(0)
+    left = torch.rand(batch, 3, h, w, generator=g) * 255
+    right = torch.rand(batch, 3, h, w, generator=g) * 255
+    gt = torch.rand(batch, 1, h, w, generator=g) * 64
+    dtype = torch.bfloat16 if precision == "bf16" else None
+
+    def step() -> float:
+        t = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=dtype, enabled=dtype is not None):
+            pred = model(left, right, iters=iters, left_degraded=left)
+            loss, _ = model_loss(name, pred, gt)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        return time.perf_counter() - t
+
+    return model, step
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--crop", type=int, nargs=2, default=(192, 256))
+    ap.add_argument("--iters", type=int, default=8)
+    ap.add_argument("--precision", default="bf16", choices=["bf16", "fp32"])
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--models", default="ivf:small,igev:small,mc:small,igev:full")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    specs = [tuple(s.split(":")) for s in args.models.split(",")]
+    steps = {}
+    for name, size in specs:
+        model, step = make_step(name, size, args.batch, tuple(args.crop), args.iters, args.precision)
+        step()  # warm-up
+        steps[(name, size)] = (step, sum(p.numel() for p in model.parameters()))
+    times = {k: [] for k in steps}
+    for _ in range(args.rounds):
+        for k, (step, _) in steps.items():
+            times[k].append(step())
+    ref = statistics.median(times[("igev", "full")]) if ("igev", "full") in times else None
+    print(f"train step: batch {args.batch}, crop {args.crop[0]}x{args.crop[1]}, iters {args.iters}, "
+          f"{args.precision}, {args.threads} threads, median of {args.rounds} rounds")
+    print(f"{'model':<12}{'params':>10}{'s/step':>10}{'min':>8}{'max':>8}{'vs igev full':>14}")
+    for (name, size), ts in times.items():
+        med = statistics.median(ts)
+        ratio = f"{med / ref:.2f}" if ref else "-"
+        print(f"{name + ':' + size:<12}{steps[(name, size)][1] / 1e6:>9.2f}M{med:>10.2f}{min(ts):>8.2f}"
+              f"{max(ts):>8.2f}{ratio:>14}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""CLI subcommands: one module each, exposing `add_arguments(parser)` and `run(args) -> int` (see ivf.cli)."""

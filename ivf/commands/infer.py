@@ -1,0 +1,165 @@
+"""`ivf infer`: disparity, point cloud and metrics for one stereo pair.
+
+Writes into --out: disparity.pfm (float px), disparity.png (colour), disparity_16bit.png (KITTI encoding),
+cloud.ply when a calibration is known, and metrics.json + error.png when --gt is given.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+MODEL_NAMES = "sgbm, ivf, igev, mc, mc+a"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `ivf infer` (no heavy imports here: `ivf infer --help` stays fast)."""
+    io = parser.add_argument_group("input and output")
+    io.add_argument("--left", required=True, type=Path, help="left (reference, full-quality) image")
+    io.add_argument("--right", required=True, type=Path,
+                    help="right image; may be smaller (factor inferred from the sizes) or grey")
+    io.add_argument("--out", required=True, type=Path, help="output folder (created)")
+    io.add_argument("--calib", type=Path, help="calibration: calib.json (shared layout) or Middlebury calib.txt; "
+                    "default: calib.json / calib.txt next to the left image, if any")
+    io.add_argument("--gt", type=Path, help="ground-truth disparity (.npy NaN = invalid, .pfm, KITTI .png)")
+    io.add_argument("--max-depth", type=float, default=None, help="drop cloud points farther than this (m)")
+
+    deg = parser.add_argument_group("simulated degradation of the right view (any option switches it on)")
+    deg.add_argument("--factor", type=float, help="downsampling factor k >= 1")
+    deg.add_argument("--color", help="colour mode: rgb, gray, desaturate, bayer")
+    deg.add_argument("--blur", type=float, help="Gaussian blur sigma (px of the small image)")
+    deg.add_argument("--noise", type=float, help="Gaussian noise sigma (grey levels)")
+    deg.add_argument("--jpeg", type=int, help="JPEG quality 1..100")
+    deg.add_argument("--resize", choices=("bilinear", "area"), help="downsampling filter (default bilinear)")
+    deg.add_argument("--seed", type=int, default=0, help="noise seed")
+
+    model = parser.add_argument_group("model")
+    model.add_argument("--model", default="sgbm", help=f"one of {MODEL_NAMES} (default sgbm)")
+    model.add_argument("--checkpoint", type=Path, help="weights (default: the shipped checkpoint, if any)")
+    model.add_argument("--size", default="small", help="network size: small or full")
+    model.add_argument("--iters", type=int, help="refinement iterations (default: the model's)")
+    model.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
+    model.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run one pair through the model and write the outputs; returns 0."""
+    import json
+
+    from ivf import degradation as deg
+    from ivf import geometry, io, metrics
+    from ivf.errors import UserError
+
+    left = io.read_image(args.left, name="left image")
+    right = io.read_image(args.right, name="right image")
+    right, spec, simulated = _degradation(args, left, right, deg)
+    print(f"right view: {right.shape[1]}x{right.shape[0]} for a {left.shape[1]}x{left.shape[0]} left view; "
+          f"{'simulated' if simulated else 'inferred'} degradation: {spec.describe()}")
+
+    import torch  # after the inputs are checked: bad input fails fast
+
+    model = _load_model(args)
+    left_t = _to_tensor(left, args.device)  # 1,3,H,W
+    right_t = _to_tensor(right, args.device)  # 1,3,h,w
+    # The exact I_L' is known only when we degraded the right view ourselves; otherwise models infer it.
+    left_degraded = deg.match_quality_tensor(left_t, spec) if simulated and args.model != "sgbm" else None
+    iters = args.iters if args.iters is not None else getattr(model, "default_iters", None)
+    with torch.no_grad():
+        prediction = model(left_t, right_t, iters=iters, trace=False, left_degraded=left_degraded)
+    disp = prediction.disparity[0, 0].float().cpu().numpy()  # H,W px
+
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    written = [io.write_pfm(out / "disparity.pfm", disp),
+               io.write_image(out / "disparity.png", geometry.colorize_disparity(disp)),
+               io.write_kitti_disparity(out / "disparity_16bit.png", disp)]
+
+    calib = _calibration(args, io)
+    if calib is not None:
+        calib = calib.fit_to(left.shape[1], left.shape[0])
+        points, colors = geometry.backproject(disp, left, calib, max_depth_m=args.max_depth)
+        written.append(geometry.write_ply(out / "cloud.ply", points, colors))
+        print(f"point cloud: {len(points)} points")
+    else:
+        print("no calibration given or found next to the left image: no point cloud written")
+
+    if args.gt is not None:
+        gt = io.read_disparity(args.gt)
+        if gt.shape != disp.shape:
+            raise UserError(f"ground truth {args.gt} is {gt.shape[1]}x{gt.shape[0]} but the left image is "
+                            f"{disp.shape[1]}x{disp.shape[0]}")
+        result = metrics.compute_metrics(disp, gt)
+        result.update(model=args.model, factor=spec.factor, color=spec.color)
+        (out / "metrics.json").write_text(json.dumps(result, indent=2))
+        written += [out / "metrics.json",
+                    io.write_image(out / "error.png", geometry.colorize_error(metrics.error_map(disp, gt)))]
+        print(f"EPE {result['epe']:.3f} px  D1 {result['d1']:.2f} %  bad1 {result['bad1']:.2f} %  "
+              f"bad2 {result['bad2']:.2f} %  bad3 {result['bad3']:.2f} %  ({result['valid_px']} valid px)")
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def _degradation(args, left, right, deg):
+    """(right, spec, simulated): the right view degraded when any degradation option is given (else as it is,
+    with the inferred spec)."""
+    from ivf.errors import UserError
+
+    options = {"factor": args.factor, "color": args.color, "blur_sigma": args.blur, "noise_sigma": args.noise,
+               "jpeg_quality": args.jpeg, "resize": args.resize}
+    given = {k: v for k, v in options.items() if v is not None}
+    if not given:
+        return right, deg.infer_degradation(left.shape[:2], right), False
+    if right.shape[:2] != left.shape[:2]:
+        raise UserError(f"the right image is already {right.shape[1]}x{right.shape[0]} (left "
+                        f"{left.shape[1]}x{left.shape[0]}): --factor/--color/... simulate a degradation of a "
+                        f"full-size right view; drop them to use the right view as it is")
+    spec = deg.Degradation(seed=args.seed, **given)
+    return deg.degrade(right, spec), spec, True
+
+
+def _load_model(args):
+    from ivf import models
+    from ivf.errors import UserError
+
+    name = args.model
+    if name not in models.NAMES:
+        raise UserError(f"unknown model {name!r}: choose one of {', '.join(models.NAMES)}")
+    checkpoint = args.checkpoint
+    if name != "sgbm" and checkpoint is None:
+        checkpoint = models.default_checkpoint(name, size=args.size)
+        if checkpoint is None:
+            print(f"note: no shipped checkpoint for {name!r} ({args.size}): using random weights, "
+                  f"the disparity is meaningless; pass --checkpoint")
+    try:
+        return models.load(name, checkpoint=checkpoint, device=args.device, size=args.size,
+                           precision=args.precision)
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.startswith("ivf."):
+            raise UserError(f"model {name!r} is not available in this version (missing {exc.name}); "
+                            f"use --model sgbm") from exc
+        raise
+
+
+def _calibration(args, io):
+    from ivf.errors import UserError
+
+    if args.calib is not None:
+        return io.load_calibration(args.calib)
+    for candidate in ("calib.json", "calib.txt"):
+        path = args.left.parent / candidate
+        if path.is_file():
+            try:
+                calib = io.load_calibration(path)
+            except UserError as exc:  # a stray file next to the image must not stop the run
+                print(f"note: ignoring {path}: {exc}")
+                continue
+            print(f"using calibration {path}")
+            return calib
+    return None
+
+
+def _to_tensor(img, device: str):
+    """H,W,3 uint8/float numpy → 1,3,H,W float32 0..255 tensor on `device`."""
+    import numpy as np
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(img, dtype=np.float32)).permute(2, 0, 1)[None].to(device)

@@ -1,0 +1,291 @@
+"""The on-disk synthetic corpus: pairs pre-generated once so that training steps never wait for data.
+
+Layout of a corpus folder:
+  manifest.json      format, generator version, SyntheticConfig, first seed, count, shard size, shard list
+  shard_00000.npz    uncompressed npz of `shard_size` pairs: left, right (n,H,W,3) uint8; disp (n,H,W) float16
+                     (left-view px; float16 keeps 1/16 px below 128 px, 1/8 px above); occlusion (n,H,W) bool;
+                     seeds (n,) int64. Pair j of shard i has seed first_seed + i·shard_size + j.
+Shards are written to a temporary name and renamed, so a shard file is always complete; a rerun with the same
+arguments skips finished shards (resumable). `CorpusDataset` memory-maps the shards (the npz members are
+stored uncompressed, so each array is a plain region of the file) and reads single pairs without loading a
+shard; the OS page cache keeps hot pairs in RAM.
+
+CLI: python -m ivf.data.corpus --out DIR --count N --height H --width W --workers W
+"""
+from __future__ import annotations
+
+import argparse
+from dataclasses import asdict, fields
+import json
+import multiprocessing
+import os
+from pathlib import Path
+import struct
+import sys
+import time
+import zipfile
+
+import numpy as np
+
+from ivf.data.datasets import StereoDataset
+from ivf.data.synthetic import GENERATOR_VERSION, SyntheticConfig, generate
+from ivf.errors import UserError
+
+FORMAT = "ivf-synthetic-corpus"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+ARRAYS = ("left", "right", "disp", "occlusion", "seeds")
+
+
+def shard_name(index: int) -> str:
+    return f"shard_{index:05d}.npz"
+
+
+def write_corpus(out: str | Path, count: int, config: SyntheticConfig = SyntheticConfig(), *, workers: int = 1,
+                 shard_size: int = 256, first_seed: int = 0, progress: bool = True) -> Path:
+    """Generate `count` pairs into `out` (created), resuming a previous run with the same arguments.
+
+    Returns the manifest path. Raises UserError when `out` holds a corpus made with other arguments.
+    """
+    if count < 1 or shard_size < 1 or workers < 1 or first_seed < 0:
+        raise UserError("count, shard size and workers must be >= 1 and the first seed >= 0")
+    root = Path(out).expanduser()
+    root.mkdir(parents=True, exist_ok=True)
+    n_shards = (count + shard_size - 1) // shard_size
+    manifest = {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "generator_version": GENERATOR_VERSION,
+        "config": asdict(config), "first_seed": int(first_seed), "count": int(count),
+        "shard_size": int(shard_size),
+        "shards": [{"file": shard_name(i), "first_seed": first_seed + i * shard_size,
+                    "count": min(shard_size, count - i * shard_size)} for i in range(n_shards)],
+        "complete": False,
+    }
+    _check_compatible(root, manifest)
+    _write_json(root / MANIFEST, manifest)
+    todo = [(str(root), i, s["first_seed"], s["count"], asdict(config)) for i, s in enumerate(manifest["shards"])
+            if not _shard_ok(root / s["file"], s["count"])]
+    started = time.time()
+    done = 0
+    if todo:
+        if workers == 1:
+            results = map(_make_shard, todo)
+            _report_loop(results, len(todo), n_shards, progress, started)
+        else:
+            ctx = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+            with ctx.Pool(processes=min(workers, len(todo)), initializer=_init_worker) as pool:
+                _report_loop(pool.imap_unordered(_make_shard, todo), len(todo), n_shards, progress, started)
+        done = len(todo)
+    manifest["complete"] = True
+    manifest["generated_pairs_this_run"] = sum(t[3] for t in todo)
+    _write_json(root / MANIFEST, manifest)
+    if progress and done:
+        secs = time.time() - started
+        pairs = manifest["generated_pairs_this_run"]
+        print(f"corpus: {pairs} pairs in {secs:.1f} s ({pairs / max(secs, 1e-9):.1f} pairs/s) → {root}",
+              file=sys.stderr)
+    return root / MANIFEST
+
+
+def _report_loop(results, n_todo: int, n_total: int, progress: bool, started: float) -> None:
+    for k, (index, n, secs) in enumerate(results, 1):
+        if progress:
+            print(f"corpus: shard {index + 1}/{n_total} ({n} pairs, {secs:.1f} s); {k}/{n_todo} this run, "
+                  f"{time.time() - started:.0f} s elapsed", file=sys.stderr, flush=True)
+
+
+def _init_worker() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # one core per worker process
+
+
+def _make_shard(task) -> tuple[int, int, float]:
+    root, index, seed0, n, config_dict = task
+    t0 = time.time()
+    config = config_from_dict(config_dict)
+    h, w = config.height, config.width
+    arrays = {
+        "left": np.empty((n, h, w, 3), np.uint8), "right": np.empty((n, h, w, 3), np.uint8),
+        "disp": np.empty((n, h, w), np.float16), "occlusion": np.empty((n, h, w), bool),
+        "seeds": np.arange(seed0, seed0 + n, dtype=np.int64),
+    }
+    for j in range(n):
+        pair = generate(seed0 + j, config)
+        arrays["left"][j], arrays["right"][j] = pair.left, pair.right
+        arrays["disp"][j], arrays["occlusion"][j] = pair.disp, pair.occlusion
+    final = Path(root) / shard_name(index)
+    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, final)
+    return index, n, time.time() - t0
+
+
+def config_from_dict(data: dict) -> SyntheticConfig:
+    """A SyntheticConfig from its manifest dict (JSON lists back to tuples; unknown keys ignored)."""
+    names = {f.name for f in fields(SyntheticConfig)}
+    return SyntheticConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items() if k in names})
+
+
+def _check_compatible(root: Path, manifest: dict) -> None:
+    path = root / MANIFEST
+    if not path.is_file():
+        if any(root.glob("shard_*.npz")):
+            raise UserError(f"{root} has shards but no {MANIFEST}: use an empty folder")
+        return
+    old = _read_manifest(root)
+    keys = ("generator_version", "config", "first_seed", "count", "shard_size")
+    new = json.loads(json.dumps(manifest))  # tuples → lists, as stored
+    diff = [k for k in keys if old.get(k) != new[k]]
+    if diff:
+        raise UserError(f"{root} holds a corpus made with different {', '.join(diff)}; resume with the same "
+                        f"arguments or choose another --out")
+
+
+def _shard_ok(path: Path, count: int) -> bool:
+    if not path.is_file():
+        return False
+    try:
+        members = open_npz_memmap(path)
+    except (OSError, ValueError, zipfile.BadZipFile, struct.error):
+        return False
+    return all(k in members for k in ARRAYS) and all(members[k].shape[0] == count for k in ARRAYS)
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def _read_manifest(root: Path) -> dict:
+    path = root / MANIFEST
+    if not path.is_file():
+        raise UserError(f"{root} is not a synthetic corpus (no {MANIFEST}); make one with "
+                        f"python -m ivf.data.corpus --out {root} --count N")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise UserError(f"{path} is not valid JSON ({exc.msg})") from exc
+    if data.get("format") != FORMAT:
+        raise UserError(f"{path} is not an {FORMAT} manifest")
+    return data
+
+
+def open_npz_memmap(path: str | Path) -> dict[str, np.memmap]:
+    """Memory-map every member of an uncompressed .npz (as np.savez writes) → {name: read-only array}."""
+    path = str(path)
+    out = {}
+    with zipfile.ZipFile(path) as zf, open(path, "rb") as f:
+        for info in zf.infolist():
+            if info.compress_type != zipfile.ZIP_STORED:
+                raise ValueError(f"{path}: member {info.filename} is compressed; cannot memory-map")
+            f.seek(info.header_offset)
+            header = f.read(30)
+            if header[:4] != b"PK\x03\x04":
+                raise ValueError(f"{path}: bad local header for {info.filename}")
+            name_len, extra_len = struct.unpack("<HH", header[26:30])
+            f.seek(info.header_offset + 30 + name_len + extra_len)
+            version = np.lib.format.read_magic(f)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+            elif version == (2, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+            else:
+                raise ValueError(f"{path}: unsupported .npy version {version}")
+            name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            out[name] = np.memmap(path, dtype=dtype, mode="r", offset=f.tell(), shape=shape,
+                                  order="F" if fortran else "C")
+    return out
+
+
+# --------------------------------------------------------------------------------------------- dataset
+
+
+class CorpusDataset(StereoDataset):
+    """The on-disk corpus as a dataset: item i is the pair with seed first_seed + i (dense GT).
+
+    Only shards that are complete on disk are used, so a corpus still being generated can be read.
+    The memory maps are opened lazily in each DataLoader worker.
+    """
+
+    sparse = False
+
+    def __init__(self, root: str | Path, augment=None, seed: int = 0, max_disp: float = 192.0):
+        super().__init__(augment, seed, max_disp)
+        self.root = Path(root).expanduser()
+        if not self.root.is_dir():
+            raise UserError(f"corpus folder not found: {self.root}")
+        self.manifest = _read_manifest(self.root)
+        if self.manifest.get("generator_version") != GENERATOR_VERSION:
+            print(f"warning: corpus {self.root} was made by generator version "
+                  f"{self.manifest.get('generator_version')}, this code is version {GENERATOR_VERSION}",
+                  file=sys.stderr)
+        self.shards = [s for s in self.manifest["shards"] if (self.root / s["file"]).is_file()]
+        if not self.shards:
+            raise UserError(f"corpus {self.root} has no finished shards yet")
+        self._starts = np.cumsum([0] + [s["count"] for s in self.shards])
+        self._maps: dict[int, dict] = {}
+
+    @property
+    def config(self) -> SyntheticConfig:
+        """The SyntheticConfig the corpus was generated with."""
+        return config_from_dict(self.manifest["config"])
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_maps"] = {}  # memory maps are reopened in the worker
+        return state
+
+    def _arrays(self, shard: int) -> dict:
+        if shard not in self._maps:
+            self._maps[shard] = open_npz_memmap(self.root / self.shards[shard]["file"])
+        return self._maps[shard]
+
+    def pair_arrays(self, index: int) -> dict:
+        """left, right (H×W×3 uint8), disp (H×W float32), occlusion (H×W bool), seed of item `index`."""
+        shard = int(np.searchsorted(self._starts, index, side="right") - 1)
+        row = int(index - self._starts[shard])
+        a = self._arrays(shard)
+        return {"left": np.array(a["left"][row]), "right": np.array(a["right"][row]),
+                "disp": np.array(a["disp"][row], np.float32), "occlusion": np.array(a["occlusion"][row]),
+                "seed": int(a["seeds"][row])}
+
+    def load(self, index: int) -> dict:
+        p = self.pair_arrays(index)
+        return {"left": p["left"], "right": p["right"], "disp": p["disp"], "valid": None,
+                "name": f"corpus/{p['seed']}"}
+
+
+# ------------------------------------------------------------------------------------------------- CLI
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m ivf.data.corpus",
+                                     description="Pre-generate synthetic stereo pairs to disk (resumable).")
+    parser.add_argument("--out", required=True, help="corpus folder (created; rerun to resume)")
+    parser.add_argument("--count", type=int, required=True, help="number of pairs")
+    parser.add_argument("--height", type=int, default=192)
+    parser.add_argument("--width", type=int, default=256)
+    parser.add_argument("--max-disp", type=float, default=192.0, help="largest disparity (px at this size)")
+    parser.add_argument("--workers", type=int, default=1, help="processes (one core each)")
+    parser.add_argument("--shard-size", type=int, default=256, help="pairs per shard file")
+    parser.add_argument("--first-seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    try:
+        config = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
+        write_corpus(args.out, args.count, config, workers=args.workers, shard_size=args.shard_size,
+                     first_seed=args.first_seed)
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,331 @@
+"""`ivf eval`: models × degradation factors × colours over a set of scenes (DESIGN §7, contract).
+
+The right view of every scene is degraded by `degrade(right, Degradation(factor, color))` and handed to the
+model as it is (small and/or grey); each model aligns it to the left view itself. Metrics come from
+`ivf.metrics.compute_metrics` (the one definition); the summary is the mean over scenes of per-scene values.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ivf.errors import UserError
+
+METRICS = ("epe", "d1", "bad1", "bad2", "bad3")
+RESULT_KEYS = ("model", "scene", "factor", "color", *METRICS, "valid_px", "seconds")
+SUMMARY_KEYS = ("model", "factor", "color", *METRICS, "scenes")
+COLORS = ("rgb", "gray")
+FORMATS = ("shared", "kitti2012", "kitti2015", "middlebury", "sceneflow", "eth3d")
+MAX_DISP_PX = 192
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What to evaluate: every model at every (factor, colour), `iters` refinement iterations."""
+
+    models: tuple[str, ...]
+    factors: tuple[float, ...] = (1.0, 2.0, 4.0, 6.0, 8.0)
+    colors: tuple[str, ...] = ("gray",)
+    iters: int = 32
+    max_disp: int = MAX_DISP_PX
+
+    def __post_init__(self) -> None:
+        if not self.models:
+            raise UserError("no models to evaluate: pass e.g. --models sgbm,igev")
+        if len(set(self.models)) != len(self.models):
+            raise UserError(f"a model is listed twice in {','.join(self.models)}")
+        if not self.factors:
+            raise UserError("no factors: pass e.g. --factors 1,2,4")
+        for factor in self.factors:
+            if not (math.isfinite(factor) and factor >= 1):
+                raise UserError(f"factor {factor} is not a downsampling factor >= 1")
+        for color in self.colors:
+            if color not in COLORS:
+                raise UserError(f"unknown colour {color!r}: choose one of {', '.join(COLORS)}")
+        if not self.colors:
+            raise UserError("no colour: pass --color gray or --color rgb")
+        if self.iters < 1:
+            raise UserError(f"--iters must be >= 1, got {self.iters}")
+        if self.max_disp < 1:
+            raise UserError(f"max_disp must be >= 1, got {self.max_disp}")
+
+
+@dataclass(frozen=True)
+class SceneRef:
+    """A scene that is loaded only when it is evaluated (`load()` returns an `ivf.io.Scene`-like object)."""
+
+    name: str
+    load: Callable[[], Any]
+
+
+# --- inputs -------------------------------------------------------------------------------------------------
+
+def as_rgb(img: np.ndarray) -> np.ndarray:
+    """H,W or H,W,1 or H,W,3 image -> H,W,3 (grey tiled); dtype kept."""
+    img = np.asarray(img)
+    if img.ndim == 2:
+        img = img[..., None]
+    if img.ndim != 3 or img.shape[2] not in (1, 3):
+        raise UserError(f"expected an H×W or H×W×3 image, got shape {img.shape}")
+    return np.repeat(img, 3, axis=2) if img.shape[2] == 1 else img
+
+
+def image_tensor(img: np.ndarray, device: str | torch.device = "cpu") -> torch.Tensor:
+    """H,W[,C] image in 0..255 -> 1,3,H,W float32 tensor in 0..255 (DESIGN §3)."""
+    rgb = np.ascontiguousarray(as_rgb(img), dtype=np.float32)  # H,W,3
+    return torch.from_numpy(rgb).permute(2, 0, 1)[None].to(device)  # 1,3,H,W
+
+
+def degraded_right(right: np.ndarray, factor: float, color: str, **spec_fields: Any) -> np.ndarray:
+    """The right view as an asymmetric rig would deliver it: `degrade(right, Degradation(factor, color))`.
+
+    right: H,W[,3] in 0..255. Returns about H/k × W/k × 3. k = 1 with rgb returns the original view.
+    """
+    from ivf.degradation import Degradation, degrade
+
+    return degrade(as_rgb(right), Degradation(factor=factor, color=color, **spec_fields))
+
+
+# --- one forward pass -----------------------------------------------------------------------------------------
+
+def model_device(model: Any) -> torch.device:
+    """The device of a model's parameters (CPU for parameter-free models such as SGBM)."""
+    params = getattr(model, "parameters", None)
+    first = next(iter(params()), None) if callable(params) else None
+    return first.device if first is not None else torch.device("cpu")
+
+
+def predict_disparity(model: Any, left: np.ndarray, right: np.ndarray, *, iters: int) -> tuple[np.ndarray, float]:
+    """Run `model` on one pair and return (disparity H,W float32 in full-res left px, forward seconds).
+
+    left: H,W[,3] 0..255; right: the right view as given (may be smaller and/or grey). The timing covers the
+    forward pass only (the model's own alignment included), synchronised on CUDA.
+    """
+    device = model_device(model)
+    left_t = image_tensor(left, device)  # 1,3,H,W
+    right_t = image_tensor(right, device)  # 1,3,h_r,w_r
+    with torch.inference_mode():
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        start = time.perf_counter()
+        pred = model(left_t, right_t, iters=iters)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        seconds = time.perf_counter() - start
+    disp = pred.disparity  # 1,1,H,W
+    if tuple(disp.shape[-2:]) != tuple(left_t.shape[-2:]):
+        raise RuntimeError(f"{getattr(model, 'name', model)!r} returned a {tuple(disp.shape)} disparity "
+                           f"for a {tuple(left_t.shape)} left view")
+    return disp[0, 0].detach().float().cpu().numpy(), seconds
+
+
+def score(disp_px: np.ndarray, gt_px: np.ndarray, max_disp: int = MAX_DISP_PX) -> dict[str, float | int | None]:
+    """`ivf.metrics.compute_metrics` as JSON-ready numbers: metrics are None when no GT pixel is valid."""
+    from ivf.metrics import compute_metrics
+
+    raw = compute_metrics(disp_px, gt_px, max_disp=max_disp)
+    valid_px = int(raw["valid_px"])
+    out: dict[str, float | int | None] = {}
+    for key in METRICS:
+        value = float(raw[key])
+        out[key] = value if valid_px > 0 and math.isfinite(value) else None
+    out["valid_px"] = valid_px
+    return out
+
+
+def evaluate_pair(model: Any, left: np.ndarray, right_given: np.ndarray, gt_px: np.ndarray, *, iters: int,
+                  max_disp: int = MAX_DISP_PX) -> dict[str, float | int | None]:
+    """Metrics (METRICS + valid_px) and forward `seconds` of `model` on one pair against GT (H,W, NaN = invalid)."""
+    disp, seconds = predict_disparity(model, left, right_given, iters=iters)
+    return {**score(disp, gt_px, max_disp), "seconds": seconds}
+
+
+# --- models and scenes ------------------------------------------------------------------------------------------
+
+def parse_checkpoints(items: Iterable[str] | None, models: Sequence[str]) -> dict[str, Path]:
+    """['igev=path.pth', ...] -> {"igev": Path}; names must be among `models`, files must exist."""
+    out: dict[str, Path] = {}
+    for item in items or ():
+        name, sep, path = item.partition("=")
+        name, path = name.strip(), path.strip()
+        if not sep or not name or not path:
+            raise UserError(f"--checkpoint {item!r}: write it as NAME=PATH, e.g. igev=weights/sceneflow.pth")
+        if name not in models:
+            raise UserError(f"--checkpoint {item!r}: {name!r} is not among the evaluated models "
+                            f"({', '.join(models)})")
+        if not Path(path).is_file():
+            raise UserError(f"--checkpoint {item!r}: no such file {path}")
+        out[name] = Path(path)
+    return out
+
+
+def build_models(names: Sequence[str], checkpoints: Mapping[str, str | Path] | None = None, *,
+                 device: str = "cpu", size: str = "small", precision: str = "fp32"
+                 ) -> tuple[dict[str, Any], list[str]]:
+    """Build every model once: ({name: model in eval mode}, notes such as "igev: ... random weights").
+
+    A model without a given checkpoint gets the shipped one (`ivf.models.default_checkpoint`), else random
+    weights, which the notes say.
+    """
+    import ivf.models as registry
+
+    checkpoints = dict(checkpoints or {})
+    models: dict[str, Any] = {}
+    notes: list[str] = []
+    for name in names:
+        if name not in registry.NAMES:
+            raise UserError(f"unknown model {name!r}: choose among {', '.join(registry.NAMES)}")
+        ckpt = checkpoints.get(name)
+        if ckpt is None and name != "sgbm":
+            ckpt = registry.default_checkpoint(name, size)
+            if ckpt is None:
+                notes.append(f"{name}: no checkpoint given and none shipped for size {size!r} — random weights")
+            else:
+                notes.append(f"{name}: shipped checkpoint {ckpt}")
+        elif ckpt is not None:
+            notes.append(f"{name}: checkpoint {ckpt}")
+        model = registry.load(name, checkpoint=ckpt, device=device, size=size, precision=precision)
+        if hasattr(model, "eval"):
+            model.eval()
+        models[name] = model
+    return models, notes
+
+
+def list_scenes(data: str | Path, fmt: str = "shared", limit: int | None = None) -> list[SceneRef]:
+    """The scenes under `data`, sorted by name, loaded lazily. fmt: one of FORMATS.
+
+    "shared": every sub-folder with left.png (or `data` itself); the others use `ivf.data.datasets`.
+    """
+    root = Path(data)
+    if fmt not in FORMATS:
+        raise UserError(f"unknown --format {fmt!r}: choose one of {', '.join(FORMATS)}")
+    if not root.is_dir():
+        raise UserError(f"--data {root}: no such folder")
+    if limit is not None and limit < 1:
+        raise UserError(f"--limit must be >= 1, got {limit}")
+    if fmt == "shared":
+        from ivf.io import find_scenes, load_scene
+
+        dirs = [root] if (root / "left.png").is_file() else find_scenes(root)
+        refs = [SceneRef(d.name, lambda d=d: load_scene(d)) for d in dirs]
+    else:
+        refs = _dataset_scenes(root, fmt)
+    if not refs:
+        raise UserError(f"--data {root}: no {fmt} scenes found (shared layout: <scene>/left.png, right.png, "
+                        "disp.npy)")
+    return refs[:limit] if limit else refs
+
+
+def _dataset_scenes(root: Path, fmt: str) -> list[SceneRef]:
+    """Scenes of a dataset root through `ivf.data.datasets` (imported lazily: it is a heavier module)."""
+    from ivf.data import datasets
+
+    dataset = datasets.open_dataset(fmt, root)
+    return [SceneRef(name, lambda i=i: dataset[i]) for i, name in enumerate(dataset.names)]
+
+
+# --- the run ---------------------------------------------------------------------------------------------------
+
+def run_evaluation(models: Mapping[str, Any], scenes: Sequence[SceneRef], config: EvalConfig, *,
+                   progress: bool = True) -> Iterator[dict[str, Any]]:
+    """Yield one result row (RESULT_KEYS) per scene × colour × factor × model.
+
+    Each scene is loaded once and its right view degraded once per (factor, colour); models are reused.
+    """
+    from tqdm import tqdm
+
+    total = len(scenes) * len(config.colors) * len(config.factors) * len(models)
+    with tqdm(total=total, desc="eval", unit="run", disable=not progress, dynamic_ncols=True) as bar:
+        for ref in scenes:
+            scene = ref.load()
+            if scene.disp is None:
+                raise UserError(f"scene {ref.name} has no ground truth (disp.npy): eval needs it")
+            gt = np.asarray(scene.disp, dtype=np.float32)
+            for color in config.colors:
+                for factor in config.factors:
+                    right = degraded_right(scene.right, factor, color)
+                    for name, model in models.items():
+                        bar.set_postfix_str(f"{name} {ref.name} k={factor:g} {color}")
+                        row = evaluate_pair(model, scene.left, right, gt, iters=config.iters,
+                                            max_disp=config.max_disp)
+                        yield {"model": name, "scene": ref.name, "factor": float(factor), "color": color,
+                               **{k: row[k] for k in (*METRICS, "valid_px")},
+                               "seconds": round(float(row["seconds"]), 4)}
+                        bar.update(1)
+
+
+def summarize(results: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Mean over scenes of the per-scene metrics, per (model, factor, colour), in first-seen order.
+
+    Scenes without valid GT (metrics None) are left out; `scenes` counts the scenes in each mean.
+    """
+    groups: dict[tuple[str, float, str], list[Mapping[str, Any]]] = {}
+    for row in results:
+        groups.setdefault((row["model"], float(row["factor"]), row["color"]), []).append(row)
+    summary = []
+    for (model, factor, color), rows in groups.items():
+        scored = [r for r in rows if r["epe"] is not None]
+        entry: dict[str, Any] = {"model": model, "factor": factor, "color": color}
+        for key in METRICS:
+            entry[key] = float(np.mean([r[key] for r in scored])) if scored else None
+        entry["scenes"] = len(scored)
+        summary.append(entry)
+    return summary
+
+
+def format_table(summary: Sequence[Mapping[str, Any]], metric: str | None = None) -> str:
+    """The paper's layout: rows = models, columns = factors, one block per colour.
+
+    Cells are "EPE / D1" by default, or the one chosen `metric` (one of METRICS).
+    """
+    if metric is not None and metric not in METRICS:
+        raise UserError(f"unknown --metric {metric!r}: choose one of {', '.join(METRICS)}")
+    keys = (metric,) if metric else ("epe", "d1")
+    blocks = []
+    for color in dict.fromkeys(s["color"] for s in summary):
+        rows = [s for s in summary if s["color"] == color]
+        factors = list(dict.fromkeys(s["factor"] for s in rows))
+        models = list(dict.fromkeys(s["model"] for s in rows))
+        cell = {(s["model"], s["factor"]): s for s in rows}
+        scenes = max((s["scenes"] for s in rows), default=0)
+        header = ["model", *[f"k={f:g}" for f in factors]]
+        lines = [header]
+        for model in models:
+            line = [model]
+            for factor in factors:
+                entry = cell.get((model, factor))
+                line.append(" / ".join(_fmt(entry[k] if entry else None, k) for k in keys))
+            lines.append(line)
+        widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
+        units = " / ".join(f"{k.upper()} ({'px' if k == 'epe' else '%'})" for k in keys)
+        title = f"{units} — right view {color}, mean over {scenes} scene(s)"
+        text = [title] + ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in
+                                    enumerate(zip(line, widths))) for line in lines]
+        text.insert(2, "-" * len(text[1]))
+        blocks.append("\n".join(text))
+    return "\n\n".join(blocks)
+
+
+def _fmt(value: float | None, key: str) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.2f}" if key == "epe" else f"{value:.1f}"
+
+
+def write_json(path: str | Path, results: Sequence[Mapping[str, Any]], summary: Sequence[Mapping[str, Any]]
+               ) -> Path:
+    """Write DESIGN §7's file {"results": [...], "summary": [...]} (strict JSON: missing values are null)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    doc = {"results": [{k: r[k] for k in RESULT_KEYS} for r in results],
+           "summary": [{k: s[k] for k in SUMMARY_KEYS} for s in summary]}
+    path.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
+    return path

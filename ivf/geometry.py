@@ -1,0 +1,174 @@
+"""Disparity → depth → coloured point cloud, PLY files, and false-colour pictures of disparity and error.
+
+Camera frame: the left camera's (OpenCV): x right, y down, z forward, metres. The calibration must belong
+to the disparity's resolution: when the images were resized, call `Calibration.rescale(sx, sy)` (or
+`fit_to(W, H)`) first — fx, cx and doffs scale with x, so depth stays correct at any size.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ivf.errors import UserError
+from ivf.io import Calibration
+
+
+def disparity_to_depth(disp_px, calib: Calibration) -> np.ndarray:
+    """Depth in metres, fx · baseline_m / (d + doffs), float32 of disp's shape; NaN where d ≤ 0, d is not
+    finite, or d + doffs ≤ 0."""
+    d = _disparity_array(disp_px)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        denom = d + np.float32(calib.doffs)
+        valid = np.isfinite(d) & (d > 0) & (denom > 0)
+        depth = np.where(valid, np.float32(calib.fx * calib.baseline_m) / np.where(valid, denom, 1.0), np.nan)
+    return depth.astype(np.float32)
+
+
+def backproject(disp_px, image, calib: Calibration, max_depth_m: float | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Coloured point cloud of the left view.
+
+    disp_px: H×W disparity (numpy, or a torch tensor with H×W elements in its last two dims).
+    image: H×W×3 RGB (uint8 or float 0..255) or None (then colours are mid-grey).
+    calib: intrinsics at this H×W (rescale first if the images were resized).
+    Returns (points N×3 float32 metres, colors N×3 uint8): X = (u − cx)·Z/fx, Y = (v − cy)·Z/fy, Z = depth;
+    invalid pixels and those farther than max_depth_m are dropped; rows in image order.
+    """
+    depth = disparity_to_depth(disp_px, calib)  # H,W
+    h, w = depth.shape
+    keep = np.isfinite(depth)
+    if max_depth_m is not None:
+        keep &= depth <= max_depth_m
+    v, u = np.nonzero(keep)
+    z = depth[v, u]
+    x = (u.astype(np.float32) - np.float32(calib.cx)) * z / np.float32(calib.fx)
+    y = (v.astype(np.float32) - np.float32(calib.cy)) * z / np.float32(calib.fy)
+    points = np.stack([x, y, z], axis=1).astype(np.float32)  # N,3
+    if image is None:
+        colors = np.full((points.shape[0], 3), 128, np.uint8)
+    else:
+        img = np.asarray(image)
+        if img.ndim == 2:
+            img = img[..., None]
+        if img.shape[:2] != (h, w):
+            raise UserError(f"image is {img.shape[1]}x{img.shape[0]} but the disparity is {w}x{h}")
+        img = np.repeat(img, 3, axis=2) if img.shape[2] == 1 else img[..., :3]
+        colors = np.clip(np.rint(img[v, u].astype(np.float32)), 0, 255).astype(np.uint8)  # N,3
+    return points, colors
+
+
+def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None) -> Path:
+    """Write a binary little-endian PLY: float x, y, z (+ uchar red, green, blue). Readable by open3d."""
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colors is not None:
+        cols = np.asarray(colors).reshape(-1, 3)
+        if cols.shape[0] != pts.shape[0]:
+            raise UserError(f"{pts.shape[0]} points but {cols.shape[0]} colours")
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vertices = np.empty(pts.shape[0], dtype=fields)
+    vertices["x"], vertices["y"], vertices["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    if colors is not None:
+        cols = np.clip(cols, 0, 255).astype(np.uint8)
+        vertices["red"], vertices["green"], vertices["blue"] = cols[:, 0], cols[:, 1], cols[:, 2]
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {pts.shape[0]}"]
+    header += [f"property {'float' if t == '<f4' else 'uchar'} {n}" for n, t in fields]
+    header.append("end_header")
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    with open(p, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(vertices.tobytes())
+    return p
+
+
+_PLY_TYPES = {"char": "i1", "uchar": "u1", "int8": "i1", "uint8": "u1", "short": "i2", "ushort": "u2",
+              "int16": "i2", "uint16": "u2", "int": "i4", "uint": "u4", "int32": "i4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read the vertices of a binary PLY (ours or open3d's) → (points N×3 float32, colors N×3 uint8 or None)."""
+    p = Path(path)
+    with open(p, "rb") as f:
+        if f.readline().strip() != b"ply":
+            raise UserError(f"{p} is not a PLY file")
+        fmt, count, props, in_vertex = None, 0, [], False
+        while True:
+            line = f.readline()
+            if not line:
+                raise UserError(f"{p}: PLY header has no end_header")
+            words = line.decode("ascii", "replace").split()
+            if not words:
+                continue
+            if words[0] == "end_header":
+                break
+            if words[0] == "format":
+                fmt = words[1]
+            elif words[0] == "element":
+                in_vertex = words[1] == "vertex"
+                count = int(words[2]) if in_vertex else count
+            elif words[0] == "property" and in_vertex:
+                if words[1] == "list":
+                    raise UserError(f"{p}: list properties on vertices are not supported")
+                props.append((words[2], _PLY_TYPES[words[1]]))
+        if fmt not in ("binary_little_endian", "binary_big_endian"):
+            raise UserError(f"{p}: only binary PLY is supported, got {fmt}")
+        endian = "<" if fmt == "binary_little_endian" else ">"
+        dtype = np.dtype([(name, endian + t) for name, t in props])
+        data = np.frombuffer(f.read(dtype.itemsize * count), dtype=dtype, count=count)
+    points = np.stack([data["x"], data["y"], data["z"]], axis=1).astype(np.float32)
+    names = set(data.dtype.names)
+    colors = None
+    if {"red", "green", "blue"} <= names:
+        colors = np.stack([data["red"], data["green"], data["blue"]], axis=1).astype(np.uint8)
+    return points, colors
+
+
+def colorize_disparity(disp, vmin: float | None = None, vmax: float | None = None) -> np.ndarray:
+    """H×W disparity → H×W×3 uint8 RGB with the TURBO colormap (near = red); invalid (NaN, ≤ 0) black.
+
+    vmin/vmax default to the valid range of this map; pass fixed values to compare maps side by side.
+    """
+    d = _disparity_array(disp)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(d) & (d > 0)
+    return _colorize(d, valid, vmin, vmax)
+
+
+def colorize_error(err, vmax: float = 5.0) -> np.ndarray:
+    """H×W error map (px, NaN = no GT) → H×W×3 uint8 RGB, TURBO from 0 (blue) to vmax px (red); NaN black.
+
+    The fixed default scale keeps error maps of different models comparable.
+    """
+    e = _disparity_array(err)
+    return _colorize(e, np.isfinite(e), 0.0, vmax)
+
+
+def _colorize(x: np.ndarray, valid: np.ndarray, vmin, vmax) -> np.ndarray:
+    out = np.zeros(x.shape + (3,), np.uint8)
+    if not valid.any():
+        return out
+    lo = float(np.min(x[valid])) if vmin is None else float(vmin)
+    hi = float(np.max(x[valid])) if vmax is None else float(vmax)
+    scaled = np.clip((np.where(valid, x, lo) - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
+    rgb = cv2.cvtColor(cv2.applyColorMap(np.rint(scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO),
+                       cv2.COLOR_BGR2RGB)
+    out[valid] = rgb[valid]
+    return out
+
+
+def _disparity_array(disp) -> np.ndarray:
+    """numpy or torch with H×W elements in the last two dims (leading dims of size 1) → float32 H×W."""
+    if hasattr(disp, "detach"):
+        disp = disp.detach().cpu().float().numpy()
+    d = np.asarray(disp, dtype=np.float32)
+    while d.ndim > 2 and d.shape[0] == 1:
+        d = d[0]
+    if d.ndim == 3 and d.shape[-1] == 1:
+        d = d[..., 0]
+    if d.ndim != 2:
+        raise UserError(f"expected one H×W disparity map, got shape {d.shape}")
+    return d

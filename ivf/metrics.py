@@ -1,0 +1,99 @@
+"""Disparity metrics (DESIGN §7, contract) — the one definition used by eval, sweep, app and tests.
+
+Valid pixels: ground truth finite, 0 < gt < max_disp (192), and inside the optional mask. A prediction that
+is not finite at a valid pixel counts as disparity 0 (fully wrong) rather than being skipped.
+EPE = mean |d − gt|; bad-N = % of valid pixels with |d − gt| > N; D1 (KITTI) = % with error > 3 px and
+> 5 % of gt. Inputs may be numpy arrays or torch tensors of any matching shape (H×W, 1×H×W, B×1×H×W).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ivf.errors import UserError
+
+MAX_DISP = 192.0
+
+
+def valid_mask(gt, mask=None, max_disp: float = MAX_DISP) -> np.ndarray:
+    """Boolean array of the pixels that count: finite gt, 0 < gt < max_disp, and mask (if given)."""
+    g = _as_array(gt)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(g) & (g > 0) & (g < max_disp)
+    if mask is not None:
+        m = _as_array(mask)
+        if m.size != g.size:
+            raise UserError(f"mask shape {m.shape} does not match ground truth shape {g.shape}")
+        valid &= m.reshape(g.shape).astype(bool)
+    return valid
+
+
+def error_map(pred, gt, mask=None, max_disp: float = MAX_DISP) -> np.ndarray:
+    """Per-pixel |d − gt| in px (float32, the gt's shape), NaN where the pixel is not valid."""
+    p, g = _pair(pred, gt)
+    valid = valid_mask(g, mask, max_disp)
+    p = np.where(np.isfinite(p), p, 0.0)
+    err = np.full(g.shape, np.nan, np.float32)
+    err[valid] = np.abs(p[valid] - g[valid])
+    return err
+
+
+def epe(pred, gt, mask=None, max_disp: float = MAX_DISP) -> float:
+    """End-point error: mean |d − gt| over valid pixels, in px (NaN when none is valid)."""
+    err = _valid_errors(pred, gt, mask, max_disp)[0]
+    return float(err.mean()) if err.size else float("nan")
+
+
+def bad_n(pred, gt, n: float, mask=None, max_disp: float = MAX_DISP) -> float:
+    """Percentage of valid pixels whose error exceeds n px."""
+    err = _valid_errors(pred, gt, mask, max_disp)[0]
+    return float(100.0 * (err > n).mean()) if err.size else float("nan")
+
+
+def d1(pred, gt, mask=None, max_disp: float = MAX_DISP) -> float:
+    """KITTI D1: percentage of valid pixels with error > 3 px and > 5 % of the gt disparity."""
+    err, g = _valid_errors(pred, gt, mask, max_disp)
+    return float(100.0 * ((err > 3.0) & (err > 0.05 * g)).mean()) if err.size else float("nan")
+
+
+def compute_metrics(pred, gt, mask=None, max_disp: float = MAX_DISP) -> dict:
+    """{"epe", "d1", "bad1", "bad2", "bad3" (percent), "valid_px" (int)} in one pass."""
+    err, g = _valid_errors(pred, gt, mask, max_disp)
+    if err.size == 0:
+        nan = float("nan")
+        return {"epe": nan, "d1": nan, "bad1": nan, "bad2": nan, "bad3": nan, "valid_px": 0}
+    return {
+        "epe": float(err.mean()),
+        "d1": float(100.0 * ((err > 3.0) & (err > 0.05 * g)).mean()),
+        "bad1": float(100.0 * (err > 1.0).mean()),
+        "bad2": float(100.0 * (err > 2.0).mean()),
+        "bad3": float(100.0 * (err > 3.0).mean()),
+        "valid_px": int(err.size),
+    }
+
+
+def _valid_errors(pred, gt, mask, max_disp) -> tuple[np.ndarray, np.ndarray]:
+    """(|d − gt|, gt) at valid pixels, both float64 1-D."""
+    p, g = _pair(pred, gt)
+    valid = valid_mask(g, mask, max_disp)
+    pv = p[valid].astype(np.float64)
+    pv[~np.isfinite(pv)] = 0.0
+    gv = g[valid].astype(np.float64)
+    return np.abs(pv - gv), gv
+
+
+def _pair(pred, gt) -> tuple[np.ndarray, np.ndarray]:
+    p, g = _as_array(pred), _as_array(gt)
+    if p.shape != g.shape:
+        if p.size != g.size:
+            raise UserError(f"prediction shape {p.shape} does not match ground truth shape {g.shape}")
+        p = p.reshape(g.shape)
+    return p, g
+
+
+def _as_array(x) -> np.ndarray:
+    if hasattr(x, "detach"):  # a torch tensor (torch is not imported here)
+        x = x.detach().cpu()
+        x = x.float() if x.is_floating_point() else x  # bf16/fp16 have no numpy dtype
+        x = x.numpy()
+    arr = np.asarray(x)
+    return arr if arr.dtype == bool else arr.astype(np.float32, copy=False)

@@ -1,0 +1,133 @@
+"""The common forward of every network: input checks, alignment of the right view, I_L', padding,
+precision, and the `Prediction` (with its optional trace) in train and eval mode alike."""
+from __future__ import annotations
+
+from contextlib import nullcontext
+from typing import Callable
+
+import torch
+import torch.nn as nn
+
+from ivf.errors import UserError
+from ivf.models.branches import normalize
+from ivf.padding import InputPadder
+from ivf.prediction import IterationRecord, Prediction
+
+PRECISIONS = ("fp32", "bf16", "fp16")
+
+
+class Recorder:
+    """Collects IterationRecords (unpadded, CPU, float32) and streams each one to a callback."""
+
+    def __init__(self, padder: InputPadder, stride: int, enabled: bool,
+                 callback: Callable[[IterationRecord], None] | None):
+        self.padder, self.stride = padder, stride
+        self.enabled = enabled or callback is not None
+        self.callback = callback
+        self.records: list[IterationRecord] = []
+
+    def _img(self, x: torch.Tensor | None) -> torch.Tensor | None:
+        return None if x is None else self.padder.unpad(x).detach().float().cpu()
+
+    def add(self, iteration: int, phase: int, disp_cat=None, disp_cor=None, peaks=None, weights=None,
+            radius=None) -> None:
+        rec = IterationRecord(
+            iteration=iteration, phase=phase, disp_cat=self._img(disp_cat), disp_cor=self._img(disp_cor),
+            peaks=None if peaks is None else (peaks.detach().float() * self.stride).cpu(),
+            peak_weights=None if weights is None else weights.detach().float().cpu(), radius=radius)
+        self.records.append(rec)
+        if self.callback is not None:
+            self.callback(rec)
+
+
+class StereoNetwork(nn.Module):
+    """Subclasses set `name`, `needs_left_degraded` and implement `_forward` on padded, normalised inputs."""
+
+    name = "network"
+    needs_left_degraded = False
+
+    def __init__(self, config):
+        super().__init__()
+        self.config = config
+        self.precision = "fp32"
+
+    @property
+    def default_iters(self) -> int:
+        return self.config.valid_iters
+
+    @property
+    def volume_scale(self) -> int:
+        return self.config.stride
+
+    def set_precision(self, precision: str) -> "StereoNetwork":
+        if precision not in PRECISIONS:
+            raise UserError(f"unknown precision {precision!r}: choose one of {', '.join(PRECISIONS)}")
+        self.precision = precision
+        return self
+
+    def _autocast(self, device: torch.device):
+        if self.precision == "fp32":
+            return nullcontext()
+        dtype = torch.bfloat16 if self.precision == "bf16" else torch.float16
+        return torch.autocast(device_type=device.type, dtype=dtype)
+
+    def _prepare(self, left: torch.Tensor, right: torch.Tensor, left_degraded: torch.Tensor | None):
+        from ivf.degradation import align_tensor, infer_degradation_tensor, match_quality_tensor
+
+        if left.ndim != 4 or left.shape[1] != 3:
+            raise UserError(f"left must be B,3,H,W, got {tuple(left.shape)}")
+        if right.ndim != 4 or right.shape[1] not in (1, 3) or right.shape[0] != left.shape[0]:
+            raise UserError(f"right must be B,3,h,w with the left's batch size, got {tuple(right.shape)}")
+        if right.shape[1] == 1:
+            right = right.expand(-1, 3, -1, -1)
+        h, w = left.shape[-2:]
+        if self.needs_left_degraded and left_degraded is None:
+            left_degraded = match_quality_tensor(left, infer_degradation_tensor(left, right))
+        right_up = align_tensor(right, (h, w))  # B,3,H,W: I_R up
+        padder = InputPadder(left.shape, self.config.pad_divisor)
+        views = [left, right_up] + ([left_degraded] if left_degraded is not None else [])
+        views = [normalize(v.float()) for v in padder.pad_tensor(*views)]
+        ld = views[2] if len(views) > 2 else None
+        return views[0], views[1], ld, padder
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor, *, iters: int | None = None, trace: bool = False,
+                left_degraded: torch.Tensor | None = None,
+                on_iteration: Callable[[IterationRecord], None] | None = None) -> Prediction:
+        """left: B,3,H,W float 0..255; right: B,3,h,w as given (smaller/grey allowed) -> Prediction at H,W."""
+        iters = self.default_iters if iters is None else int(iters)
+        if iters < 1:
+            raise UserError("iters must be >= 1")
+        l, r, ld, padder = self._prepare(left, right, left_degraded)
+        rec = Recorder(padder, self.config.stride, trace, on_iteration)
+        with self._autocast(l.device):
+            pred = self._forward(l, r, ld, iters=iters, rec=rec, trace=trace)
+        unpad = padder.unpad
+        pred.disparity = unpad(pred.disparity).float()
+        pred.disp_init = None if pred.disp_init is None else unpad(pred.disp_init).float()
+        pred.disp_cat_seq = [unpad(d).float() for d in pred.disp_cat_seq]
+        pred.disp_cor_seq = [unpad(d).float() for d in pred.disp_cor_seq]
+        if trace:
+            pred.trace = rec.records
+            pred.volume_scale = self.config.stride
+            pred.volume_origin = (padder.pad[0], padder.pad[2])
+        else:
+            pred.volumes = None
+        return pred
+
+    @torch.no_grad()
+    def cost_volumes(self, left: torch.Tensor, right: torch.Tensor,
+                     left_degraded: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Raw matching-cost logits {"cor"/"cat": B,D,h,w} on the padded 1/stride grid (no GRU iterations)."""
+        l, r, ld, _ = self._prepare(left, right, left_degraded)
+        with self._autocast(l.device):
+            vols = self._volumes(l, r, ld)
+        return {k: v.float() for k, v in vols.items()}
+
+    def _need_upsample(self, itr: int, iters: int, rec: Recorder) -> bool:
+        return self.training or rec.enabled or itr == iters - 1
+
+    def _forward(self, l, r, ld, *, iters: int, rec: Recorder, trace: bool) -> Prediction:
+        raise NotImplementedError
+
+    def _volumes(self, l, r, ld) -> dict[str, torch.Tensor]:
+        raise NotImplementedError

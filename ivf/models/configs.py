@@ -1,0 +1,208 @@
+"""Frozen configs of the networks. Sizes: `full` = the official/paper models, `small` = CPU-trainable.
+
+Every iteration schedule (MC's radii and peak counts, IVF's phase switch) is a config field.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+
+from ivf.errors import UserError
+
+
+@dataclass(frozen=True)
+class CascadeStage:
+    """One stage of MC-Stereo's cascade search: `iters` iterations (None = all remaining) with K peaks."""
+
+    iters: int | None
+    peaks: int
+    radius: int
+
+
+DEFAULT_CASCADE = (CascadeStage(6, 3, 12), CascadeStage(10, 3, 4), CascadeStage(None, 1, 2))
+
+
+@dataclass(frozen=True)
+class ConcatConfig:
+    """Concatenation (group-wise) branch: MobileNetV2 U-Net + stems -> volume -> hourglass (IGEV)."""
+
+    backbone: str = "mobilenetv2_100"
+    stem_ch: tuple[int, ...] = (32, 48)  # per stem stride 2, 4 (, 8)
+    groups: int = 8
+    hourglass_ch: int = 8
+
+
+@dataclass(frozen=True)
+class CorrConfig:
+    """Correlation branch: ConvNeXt U-Net encoder -> plain correlation volume (MC-Stereo)."""
+
+    backbone: str = "convnext_base"
+    feat_ch: int = 256
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Shared fields of IGEV, MC and IVF configs.
+
+    downsample: 2 -> volumes and GRUs at 1/4 (official); 3 -> at 1/8 (small).
+    hidden: GRU hidden channels per level (1/s, 1/2s, 1/4s); len = number of GRU levels.
+    """
+
+    size: str = "full"
+    max_disp: int = 192
+    downsample: int = 2
+    hidden: tuple[int, ...] = (128, 128, 128)
+    context_widths: tuple[int, int, int] = (64, 96, 128)
+    head_hidden: int = 256
+    motion_ch: int = 128  # motion-encoder output channels (incl. the appended disparity channels)
+    motion_mid: int = 64  # motion-encoder inner channels (cost and disparity paths)
+    mask_hidden: int = 256  # hidden channels of the convex-upsampling mask heads
+    train_iters: int = 22
+    valid_iters: int = 32
+
+    def __post_init__(self):
+        if self.downsample not in (2, 3):
+            raise UserError("downsample must be 2 (1/4) or 3 (1/8)")
+        if not 1 <= len(self.hidden) <= 3:
+            raise UserError("hidden must list 1 to 3 GRU levels")
+        if self.max_disp % (2 ** self.downsample * 8):
+            raise UserError(f"max_disp {self.max_disp} must be a multiple of {2 ** self.downsample * 8}")
+
+    @property
+    def stride(self) -> int:
+        return 2 ** self.downsample
+
+    @property
+    def levels(self) -> int:
+        """Disparity levels of the volumes at 1/stride."""
+        return self.max_disp // self.stride
+
+    @property
+    def pad_divisor(self) -> int:
+        return max(32, self.stride * 8)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class IGEVConfig(NetworkConfig):
+    concat: ConcatConfig = field(default_factory=ConcatConfig)
+    corr_radius: int = 4
+    corr_levels: int = 2
+
+
+@dataclass(frozen=True)
+class MCConfig(NetworkConfig):
+    corr: CorrConfig = field(default_factory=CorrConfig)
+    cascade: tuple[CascadeStage, ...] = DEFAULT_CASCADE
+    context_backbone: str = "convnext_base"
+    context_width: int = 128
+    cost_c1: int = 32
+    degrade_left: bool = False  # True = MC-Stereo+A: the correlation sees (I_L', I_R up)
+
+    def __post_init__(self):
+        super().__post_init__()
+        _check_cascade(self.cascade)
+
+
+@dataclass(frozen=True)
+class IVFConfig(NetworkConfig):
+    """IVF-AStereo (DESIGN §5.2). fusion: Table 6's scheme 1-5 (5 = both directions with two phases).
+
+    input_mode (Table 4): which left view each branch sees — "ivf": correlation I_L', concatenation I_L;
+    "plain": both I_L; "degraded": both I_L'; "swapped": correlation I_L, concatenation I_L'.
+    """
+
+    concat: ConcatConfig = field(default_factory=ConcatConfig)
+    corr: CorrConfig = field(default_factory=CorrConfig)
+    cascade: tuple[CascadeStage, ...] = DEFAULT_CASCADE
+    gev_radius: int = 4
+    gev_levels: int = 2
+    message_ch: int = 64
+    phase2_start: int = 7  # 1-based iteration where GRU1's cost starts feeding GRU2
+    fusion: int = 5
+    input_mode: str = "ivf"
+    cost_c1: int = 32
+
+    def __post_init__(self):
+        super().__post_init__()
+        _check_cascade(self.cascade)
+        if self.fusion not in (1, 2, 3, 4, 5):
+            raise UserError("fusion must be one of Table 6's schemes 1-5")
+        if self.input_mode not in ("ivf", "plain", "degraded", "swapped"):
+            raise UserError("input_mode must be ivf, plain, degraded or swapped")
+        if self.phase2_start < 1:
+            raise UserError("phase2_start is a 1-based iteration (>= 1)")
+
+    @property
+    def num_peaks(self) -> int:
+        return self.cascade[0].peaks
+
+
+def _check_cascade(cascade: tuple[CascadeStage, ...]) -> None:
+    if not cascade or cascade[-1].iters is not None:
+        raise UserError("the last cascade stage must run for the remaining iterations (iters=None)")
+    for st in cascade:
+        if st.peaks < 1 or st.radius < 1:
+            raise UserError("cascade stages need peaks >= 1 and radius >= 1")
+
+
+def with_peaks(cascade: tuple[CascadeStage, ...], k: int) -> tuple[CascadeStage, ...]:
+    """The cascade with K peaks in its multi-peak stages (Table 5's ablation); single-peak stages stay."""
+    first = cascade[0].peaks
+    return tuple(CascadeStage(s.iters, k if s.peaks == first else s.peaks, s.radius) for s in cascade)
+
+
+SMALL = dict(size="small", downsample=3, hidden=(48, 48), context_widths=(32, 48, 64), head_hidden=64,
+             motion_ch=64, motion_mid=32, mask_hidden=64, train_iters=8, valid_iters=16)
+SMALL_CONCAT = ConcatConfig(backbone="mobilenetv2_050", stem_ch=(16, 24, 32), groups=8, hourglass_ch=8)
+SMALL_CORR = CorrConfig(backbone="convnext_atto", feat_ch=64)
+SMALL_CASCADE = (CascadeStage(3, 3, 6), CascadeStage(5, 3, 2), CascadeStage(None, 1, 1))
+
+
+def make_config(name: str, size: str = "full", **overrides):
+    """Config for model `name` ("igev", "mc", "mc+a", "ivf") at `size`, with field overrides."""
+    if size not in ("full", "small"):
+        raise UserError(f"unknown size {size!r}: choose full or small")
+    base: dict = {}
+    if size == "small":
+        base.update(SMALL)
+    if name == "igev":
+        cls = IGEVConfig
+        if size == "small":
+            base.update(concat=SMALL_CONCAT)
+    elif name in ("mc", "mc+a"):
+        cls = MCConfig
+        base.update(degrade_left=(name == "mc+a"))
+        if size == "small":
+            base.update(corr=SMALL_CORR, cascade=SMALL_CASCADE, context_backbone="convnext_atto",
+                        context_width=48, cost_c1=32)
+    elif name == "ivf":
+        cls = IVFConfig
+        if size == "small":
+            base.update(concat=SMALL_CONCAT, corr=SMALL_CORR, cascade=SMALL_CASCADE, message_ch=32,
+                        phase2_start=4, gev_radius=3)
+    else:
+        raise UserError(f"no network config for {name!r}")
+    names = {f.name for f in fields(cls)}
+    unknown = set(overrides) - names
+    if unknown:
+        raise UserError(f"unknown option(s) for {name}: {', '.join(sorted(unknown))}")
+    base.update(overrides)
+    return cls(**base)
+
+
+def config_from_dict(cls_name: str, data: dict):
+    """Rebuild a config stored in a checkpoint (nested dataclasses from dicts)."""
+    cls = {"IGEVConfig": IGEVConfig, "MCConfig": MCConfig, "IVFConfig": IVFConfig}[cls_name]
+    data = dict(data)
+    if "concat" in data and isinstance(data["concat"], dict):
+        data["concat"] = ConcatConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data["concat"].items()})
+    if "corr" in data and isinstance(data["corr"], dict):
+        data["corr"] = CorrConfig(**data["corr"])
+    if "cascade" in data:
+        data["cascade"] = tuple(CascadeStage(**s) if isinstance(s, dict) else s for s in data["cascade"])
+    for key in ("hidden", "context_widths"):
+        if key in data:
+            data[key] = tuple(data[key])
+    return cls(**data)

@@ -1,0 +1,127 @@
+"""IVF-AStereo (DESIGN §5.2): a correlation volume from (I_L', I_R up) refined by GRU1 (multi-peak cascade,
+after MC-Stereo) and a concatenation volume from (I_L, I_R up) refined by GRU2 (after IGEV-Stereo), fused
+iteratively: GRU2's disparity feeds GRU1 every iteration; GRU1's refined cost feeds GRU2 in phase 2.
+
+Attribute names follow IGEV (concatenation branch, context encoder, `update_block` = GRU2) and MC
+(`fnet`, `update_block_<stage>` = GRU1), so official checkpoints warm-start the matching branches.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from ivf.models.base import Recorder, StereoNetwork
+from ivf.models.branches import (GRU1Out, build_concat_branch, build_corr_branch, build_gru1, build_gru2,
+                                 build_gru2_upsampler, build_init_upsampler, build_zqr, concat_forward,
+                                 context_states, corr_volume, full_precision, gru1_step, initial_peaks,
+                                 stage_index, upsample_gru2, upsample_init)
+from ivf.models.configs import IVFConfig
+from ivf.nn.extractors import ContextHeads, MultiBasicEncoder
+from ivf.nn.lookup import GeometryLookup, PeakLookup
+from ivf.nn.upsampling import convex_upsample, soft_argmin
+from ivf.prediction import Prediction
+
+
+class IVFAStereo(StereoNetwork):
+    name = "ivf"
+    needs_left_degraded = True
+
+    def __init__(self, config: IVFConfig):
+        super().__init__(config)
+        cfg = config
+        hidden = list(cfg.hidden)
+        # context: one trunk on I_L; GRU2 uses `cnet`'s heads, GRU1 its own heads (`cor_heads`)
+        self.cnet = MultiBasicEncoder(hidden, cfg.context_widths, downsample=cfg.downsample)
+        self.cor_heads = ContextHeads([cfg.context_widths[2]] * len(hidden), hidden)
+        build_concat_branch(self, cfg, cfg.concat)
+        gev_ch = cfg.gev_levels * (2 * cfg.gev_radius + 1) * cfg.concat.groups
+        build_gru2(self, cfg, gev_ch + cfg.message_ch)
+        self.context_zqr_convs = build_zqr(cfg, hidden)
+        build_init_upsampler(self, cfg, cfg.concat, self.desc.out_channels)
+        build_gru2_upsampler(self, cfg, cfg.concat, self.gru2_mask_ch)
+        build_corr_branch(self, cfg, cfg.corr)
+        build_gru1(self, cfg, cfg.cascade, cfg.cost_c1, extra_disp_ch=1)
+        self.cor_context_zqr_convs = build_zqr(cfg, hidden)
+        # m_R: GRU1's refined cost and candidate offsets -> message for GRU2, one encoder per cascade stage
+        self.message_encoders = nn.ModuleList([
+            nn.Sequential(nn.Conv2d(2 * st.peaks * (2 * st.radius + 1), cfg.message_ch, 1), nn.ReLU(inplace=True))
+            for st in cfg.cascade])
+
+    # which left view each branch sees (Table 4)
+    def _branch_inputs(self, l, ld):
+        mode = self.config.input_mode
+        cat_left = ld if mode in ("degraded", "swapped") else l
+        cor_left = l if mode in ("plain", "swapped") else ld
+        return cat_left, cor_left
+
+    def _volumes(self, l, r, ld):
+        cat_left, cor_left = self._branch_inputs(l, ld)
+        co = concat_forward(self, self.config, cat_left, r)
+        return {"cor": corr_volume(self, self.config, cor_left, r)[:, 0], "cat": co.init_logits}
+
+    def phase(self, iteration: int) -> int:
+        """1 or 2 for a 1-based iteration."""
+        return 2 if iteration >= self.config.phase2_start else 1
+
+    def _sends(self, iteration: int) -> tuple[bool, bool]:
+        """(GRU1's cost -> GRU2, GRU2's disparity -> GRU1) under fusion scheme 1-5 (Table 6)."""
+        f = self.config.fusion
+        cost_to_gru2 = f in (2, 4) or (f == 5 and self.phase(iteration) == 2)
+        disp_to_gru1 = f in (3, 4, 5)
+        return cost_to_gru2, disp_to_gru1
+
+    def _message(self, prev: GRU1Out | None, prev_stage: int, disp_cat: torch.Tensor, send: bool) -> torch.Tensor:
+        b, _, h, w = disp_cat.shape
+        if not send or prev is None:
+            return disp_cat.new_zeros(b, self.config.message_ch, h, w)
+        offsets = prev.candidates - disp_cat  # B,M,h,w candidates relative to D_cat^{i-1}
+        return self.message_encoders[prev_stage](torch.cat((prev.cost, offsets), 1))  # B,msg,h,w
+
+    def _forward(self, l, r, ld, *, iters: int, rec: Recorder, trace: bool) -> Prediction:
+        cfg = self.config
+        cat_left, cor_left = self._branch_inputs(l, ld)
+        co = concat_forward(self, cfg, cat_left, r)
+        init = soft_argmin(co.init_logits)  # B,1,h,w D_cat^0 (level units)
+        vol = corr_volume(self, cfg, cor_left, r)  # B,1,D,h,w C_cor
+        trunk = self.cnet.trunk(l)
+        net2, inp2 = context_states(self.cnet.heads(trunk), self.context_zqr_convs)
+        net1, inp1 = context_states(self.cor_heads(trunk), self.cor_context_zqr_convs)
+        context1 = net1[0]
+        with full_precision(l):
+            gev_lookup = GeometryLookup(co.gev.float(), None, cfg.gev_radius, cfg.gev_levels)
+        peak_lookup = PeakLookup(vol, 2)
+        peaks = initial_peaks(vol, cfg.cascade[0].peaks)
+        disp_cat, prev, prev_stage = init, None, 0
+        seq_cat, seq_cor = [], []
+        for itr in range(iters):
+            i = itr + 1
+            send_cost, send_disp = self._sends(i)
+            # GRU2: concatenation-volume lookup around D_cat^{i-1} + GRU1's message (phase 2)
+            disp_cat = disp_cat.detach()
+            with full_precision(l):
+                c_l = gev_lookup(disp_cat)  # B,G*L*(2r+1),h,w
+            msg = self._message(prev, prev_stage, disp_cat, send_cost)
+            net2, mask2, delta = self.update_block(net2, inp2, torch.cat((c_l, msg.to(c_l.dtype)), 1), disp_cat)
+            disp_cat = disp_cat + delta.float()  # D_cat^i
+            # GRU1: multi-peak lookup around the peaks, sees D_cat^i
+            d_in = disp_cat.detach() if send_disp else torch.zeros_like(disp_cat)
+            g = gru1_step(self, cfg.cascade, itr, net1, inp1, context1, peak_lookup, peaks, extra_disp=d_in)
+            if self._need_upsample(itr, iters, rec):
+                up_cat = upsample_gru2(self, cfg, disp_cat, mask2, co.stems_left)
+                up_cor = convex_upsample(g.disp, g.mask, cfg.stride)
+                seq_cat.append(up_cat)
+                seq_cor.append(up_cor)
+                st = stage_index(cfg.cascade, itr)
+                rec.add(i, self.phase(i), disp_cat=up_cat, disp_cor=up_cor, peaks=peaks, weights=g.peak_weights,
+                        radius=cfg.cascade[st].radius)
+            prev, prev_stage = g, stage_index(cfg.cascade, itr)
+            net1, peaks = g.net, g.next_peaks
+        keep = slice(None) if self.training else slice(-1, None)
+        pred = Prediction(disparity=seq_cat[-1], disp_cat_seq=seq_cat[keep], disp_cor_seq=seq_cor[keep])
+        if self.training:
+            pred.disp_init = upsample_init(self, cfg, init, co)
+        if trace:
+            with full_precision(l):
+                pred.volumes = {"cor": torch.log_softmax(vol[:, 0].float(), 1).detach().cpu(),
+                                "cat": torch.log_softmax(co.init_logits.float(), 1).detach().cpu()}
+        return pred

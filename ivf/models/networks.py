@@ -1,0 +1,57 @@
+"""Builds the networks by name and loads checkpoints (ours or the official bare state dicts)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ivf.errors import UserError
+from ivf.models.configs import make_config
+
+
+def build_network(name: str, checkpoint: str | Path | None = None, device: str = "cpu", size: str = "small",
+                  precision: str = "fp32", **overrides):
+    """A network ("igev", "mc", "mc+a", "ivf") in eval mode on `device`.
+
+    With a checkpoint of ours, its stored config wins over `size` (overrides still apply on top).
+    """
+    from ivf.models.checkpoint import load_into, read_checkpoint
+
+    state = None
+    if checkpoint is not None:
+        ckpt = read_checkpoint(checkpoint)
+        if ckpt.config is not None:
+            cfg_dict = dict(ckpt.config)
+            cfg_dict.update(overrides)
+            overrides, size = cfg_dict, cfg_dict.get("size", size)
+        state = ckpt
+    model = model_from_config(name, make_config_from(name, size, overrides))
+    if state is not None:
+        load_into(model, state)
+    return model.to(device).eval().set_precision(precision)
+
+
+def make_config_from(name: str, size: str, values: dict):
+    from ivf.models.configs import config_from_dict, IGEVConfig, IVFConfig, MCConfig
+
+    if values and "size" in values:
+        cls = {"igev": IGEVConfig, "mc": MCConfig, "mc+a": MCConfig, "ivf": IVFConfig}[name]
+        vals = dict(values)
+        if name in ("mc", "mc+a"):
+            vals["degrade_left"] = name == "mc+a"
+        return config_from_dict(cls.__name__, vals)
+    return make_config(name, size, **values)
+
+
+def model_from_config(name: str, cfg):
+    if name == "igev":
+        from ivf.models.igev import IGEVStereo
+
+        return IGEVStereo(cfg)
+    if name in ("mc", "mc+a"):
+        from ivf.models.mc import MCStereo
+
+        return MCStereo(cfg)
+    if name == "ivf":
+        from ivf.models.ivf_astereo import IVFAStereo
+
+        return IVFAStereo(cfg)
+    raise UserError(f"unknown network {name!r}")

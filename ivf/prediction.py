@@ -1,0 +1,87 @@
+"""The one return type of every model (DESIGN §5.4, contract).
+
+Disparities are positive, left-view, in pixels of the left image's full resolution (x_right = x_left - d).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+
+@dataclass
+class IterationRecord:
+    """One refinement iteration (1-based). Tensors are detached, on the CPU, float32.
+
+    disp_cat: B,1,H,W  GRU2 / IGEV disparity after this iteration (None for MC-Stereo)
+    disp_cor: B,1,H,W  GRU1 / MC-Stereo soft-argmax disparity (None for IGEV)
+    peaks: B,K,H/s,W/s  multi-peak centres used by GRU1 in this iteration, full-resolution pixels
+    peak_weights: B,K,H/s,W/s  softmax mass of each peak's window after the update
+    radius: search radius of the lookup, in volume (1/s) levels
+    phase: 1 or 2 for IVF (phase 2 = GRU1's cost feeds GRU2); 0 for models without phases
+    """
+
+    iteration: int
+    phase: int
+    disp_cat: torch.Tensor | None = None
+    disp_cor: torch.Tensor | None = None
+    peaks: torch.Tensor | None = None
+    peak_weights: torch.Tensor | None = None
+    radius: int | None = None
+
+
+@dataclass
+class CostCurve:
+    """A matching-cost distribution at one pixel: probabilities over candidate disparities (full-res px)."""
+
+    disparities: np.ndarray  # D
+    probabilities: np.ndarray  # D, sums to 1
+
+
+@dataclass
+class Prediction:
+    """disparity: B,1,H,W final disparity (GRU2's for IVF).
+
+    disp_init: B,1,H,W initial disparity from the concatenation volume (IGEV, IVF; training loss) or None.
+    disp_cat_seq / disp_cor_seq: full-resolution per-iteration predictions used by the losses; filled in
+      training mode (every iteration) and holds only the last one in eval mode.
+    trace: per-iteration records when forward(..., trace=True), else None.
+    volumes: when traced, 1/s-resolution log-probabilities {"cor": B,D,h,w, "cat": B,D,h,w} for cost_at.
+    volume_scale: pixels of the full-resolution image per volume level and per volume pixel (4 or 8).
+    volume_origin: padding offset (full-res px) of the image inside the volumes' padded grid.
+    """
+
+    disparity: torch.Tensor
+    disp_init: torch.Tensor | None = None
+    disp_cat_seq: list[torch.Tensor] = field(default_factory=list)
+    disp_cor_seq: list[torch.Tensor] = field(default_factory=list)
+    trace: list[IterationRecord] | None = None
+    volumes: dict[str, torch.Tensor] | None = None
+    volume_scale: int = 4
+    volume_origin: tuple[int, int] = (0, 0)  # (x, y) of the image's pixel 0 inside the padded volume grid
+
+    def cost_at(self, x: int, y: int, batch: int = 0) -> dict[str, CostCurve]:
+        """Cost distributions of each traced volume at full-resolution pixel (x, y), without re-running.
+
+        Returns {"cor": CostCurve, "cat": CostCurve} (the volumes the model has). Candidate disparities are
+        in full-resolution pixels (level index times the volume scale).
+        """
+        if not self.volumes:
+            raise ValueError("this prediction has no volumes: run forward(..., trace=True)")
+        h_full, w_full = self.disparity.shape[-2:]
+        if not (0 <= x < w_full and 0 <= y < h_full):
+            raise ValueError(f"pixel ({x}, {y}) is outside the {w_full}x{h_full} image")
+        out = {}
+        ox, oy = self.volume_origin
+        for name, logp in self.volumes.items():
+            _, d, h, w = logp.shape
+            xs = min(int((x + ox) // self.volume_scale), w - 1)
+            ys = min(int((y + oy) // self.volume_scale), h - 1)
+            p = logp[batch, :, ys, xs].float().exp()
+            p = p / p.sum().clamp_min(1e-12)
+            out[name] = CostCurve(
+                disparities=(np.arange(d, dtype=np.float32) * self.volume_scale),
+                probabilities=p.numpy().astype(np.float32),
+            )
+        return out

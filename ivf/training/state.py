@@ -1,0 +1,179 @@
+"""The resumable training state on disk: atomic writes, RNG capture, `state.pt` / `state_prev.pt`, the CSV log.
+
+The state file holds only tensors, plain containers and primitives, so it loads with
+`torch.load(..., weights_only=True)`:
+    {"format": "ivf-train-state", "version": 1, "step", "samples_seen", "wall_s", "last_loss",
+     "config": TrainConfig.to_dict(), "model": state_dict, "optimizer", "scheduler", "scaler",
+     "rng": [one capture_rng() dict per rank], "world_size", "dataset_len"}
+"""
+from __future__ import annotations
+
+import csv
+import os
+import random
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ivf.errors import UserError
+
+STATE_FORMAT = "ivf-train-state"
+STATE_VERSION = 1
+STATE_NAME = "state.pt"
+PREV_STATE_NAME = "state_prev.pt"
+LOG_NAME = "train_log.csv"
+LOG_FIELDS = ("step", "loss", "epe", "lr", "seconds", "wall_time")
+
+
+def _fsync_dir(directory: Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:  # some file systems do not allow opening directories
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _write_temp(obj: Any, directory: Path, name: str) -> str:
+    """torch.save `obj` to a new fsynced temporary file in `directory` (so a rename onto `name` is atomic)."""
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp_name, 0o644)  # mkstemp makes 0600 files; checkpoints are meant to be shared
+    except BaseException:
+        os.unlink(tmp_name)
+        raise
+    return tmp_name
+
+
+def atomic_save(obj: Any, path: str | Path) -> None:
+    """torch.save `obj` to `path` so that `path` is either the old file or the complete new one, never a part.
+
+    Writes a temporary file in the same directory, fsyncs it, then os.replace()s it over `path`.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp_name = _write_temp(obj, path.parent, path.name)
+    os.replace(tmp_name, path)
+    _fsync_dir(path.parent)
+
+
+def capture_rng(device: torch.device) -> dict[str, Any]:
+    """This process's python, numpy, torch (and CUDA device) RNG states as weights_only-loadable values."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    state = {
+        "python": random.getstate(),  # (version, tuple of 625 ints, gauss_next)
+        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "gauss": float(gauss)},
+        "torch": torch.get_rng_state(),
+        "cuda": None,
+    }
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def restore_rng(state: dict[str, Any], device: torch.device) -> None:
+    """Inverse of `capture_rng`."""
+    version, keys, gauss_next = state["python"]
+    random.setstate((version, tuple(keys), gauss_next))
+    n = state["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    torch.set_rng_state(state["torch"])
+    if device.type == "cuda" and state.get("cuda") is not None:
+        torch.cuda.set_rng_state(state["cuda"], device)
+
+
+def save_training_state(out_dir: str | Path, state: dict[str, Any]) -> Path:
+    """Write `out_dir/state.pt` atomically, keeping the previous one as `state_prev.pt`. Returns the path.
+
+    If the process dies between the two renames only `state_prev.pt` exists; `load_training_state` falls back to it.
+    """
+    out_dir = Path(out_dir)
+    path, prev = out_dir / STATE_NAME, out_dir / PREV_STATE_NAME
+    state = {"format": STATE_FORMAT, "version": STATE_VERSION, **state}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # Write the new file first: a failure here leaves state.pt and state_prev.pt as they were.
+    tmp_name = _write_temp(state, out_dir, STATE_NAME)
+    if path.exists():
+        os.replace(path, prev)
+    os.replace(tmp_name, path)
+    _fsync_dir(out_dir)
+    return path
+
+
+def read_state_file(path: str | Path) -> dict[str, Any]:
+    """Load one state file (weights_only=True) and check its format; raises UserError when unreadable."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated, corrupt or foreign file
+        raise UserError(f"cannot read the training state {path}: {exc}") from exc
+    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+        raise UserError(f"{path} is not an ivf training state (is it a model checkpoint? use --init for those)")
+    if state.get("version", 0) > STATE_VERSION:
+        raise UserError(f"{path} was written by a newer ivf (state version {state['version']}): update ivf")
+    return state
+
+
+def load_training_state(out_dir: str | Path) -> dict[str, Any] | None:
+    """The newest readable state in `out_dir` (state.pt, else state_prev.pt with a warning); None when there is none."""
+    out_dir = Path(out_dir)
+    path, prev = out_dir / STATE_NAME, out_dir / PREV_STATE_NAME
+    if path.exists():
+        try:
+            return read_state_file(path)
+        except UserError as exc:
+            if not prev.exists():
+                raise
+            warnings.warn(f"{exc}; resuming from the previous state {prev}", stacklevel=2)
+    if prev.exists():
+        if not path.exists():
+            warnings.warn(f"{path} is missing; resuming from the previous state {prev}", stacklevel=2)
+        return read_state_file(prev)
+    return None
+
+
+class CsvLog:
+    """`train_log.csv`: one row per logged step (step, mean loss, mean EPE, lr, seconds per step, wall time in s).
+
+    Opening it for a run that resumes at step S drops rows after S (written after the last checkpoint by a run
+    that was then killed), so the log continues exactly where the state does.
+    """
+
+    def __init__(self, path: str | Path, resume_step: int = 0):
+        self.path = Path(path)
+        if resume_step == 0 or not self.path.exists():
+            self._rewrite([])
+        else:
+            with open(self.path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if r.get("step") and int(r["step"]) <= resume_step]
+            self._rewrite(rows)
+
+    def _rewrite(self, rows: list[dict[str, str]]) -> None:
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=LOG_FIELDS, extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(tmp, self.path)
+
+    def append(self, step: int, loss: float, epe: float, lr: float, seconds: float, wall_time: float) -> None:
+        """Add one row and flush it to disk."""
+        with open(self.path, "a", newline="") as f:
+            csv.writer(f).writerow([step, f"{loss:.6g}", f"{epe:.6g}", f"{lr:.6g}", f"{seconds:.4g}",
+                                    f"{wall_time:.1f}"])
+
+    def rows(self) -> list[dict[str, str]]:
+        with open(self.path, newline="") as f:
+            return list(csv.DictReader(f))

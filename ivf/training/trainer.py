@@ -1,0 +1,491 @@
+"""The training loop behind `ivf train`: IGEV's recipe (AdamW + OneCycle, grad clip 1.0, frozen BatchNorm2d),
+autocast mixed precision, atomic resumable checkpoints, a NaN guard, signals, a CSV log and DDP.
+
+Per step there is exactly one host sync: the loss, EPE, grad norm and stop flag are reduced over the ranks and
+read together, which the NaN guard (no optimizer step on a non-finite loss), the progress bar, the log and a
+coordinated stop on SIGINT/SIGTERM all need.
+"""
+from __future__ import annotations
+
+import datetime
+import functools
+import math
+import os
+import platform
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+import warnings
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+
+from ivf.errors import UserError
+from ivf.training.config import TrainConfig
+from ivf.training.distributed import (
+    DistContext,
+    SampleStream,
+    SeededSamples,
+    all_reduce_sum,
+    barrier,
+    broadcast_object,
+    collate_samples,
+    gather_objects,
+    init_distributed,
+    shutdown_distributed,
+    worker_init,
+)
+from ivf.training.state import (
+    LOG_NAME,
+    PREV_STATE_NAME,
+    STATE_NAME,
+    CsvLog,
+    capture_rng,
+    load_training_state,
+    restore_rng,
+    save_training_state,
+)
+
+MODEL_NAME = "model.pt"
+LossFn = Callable[..., tuple[torch.Tensor, dict[str, Any]]]
+SaveModelFn = Callable[[Path, nn.Module, dict[str, Any]], None]
+
+
+class NonFiniteLossError(UserError):
+    """The loss (or the gradient norm) became NaN/inf: training stopped before the optimizer step."""
+
+
+@dataclass
+class Components:
+    """What a run trains, on what, with which loss, and how it saves weights (the CLI builds the real ones;
+    tests pass small stand-ins).
+
+    loss_fn(model_name, prediction, gt B,1,H,W, valid B,1,H,W bool) -> (scalar loss, metrics with "epe").
+    save_model(path, model, meta) writes the model checkpoint atomically.
+    """
+
+    model: nn.Module
+    dataset: Dataset
+    loss_fn: LossFn
+    save_model: SaveModelFn
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """step: steps done in total; interrupted: stopped early by a signal or `stop_at`; last_loss: mean recent loss."""
+
+    step: int
+    interrupted: bool
+    out: Path
+    last_loss: float
+
+
+def build_components(config: TrainConfig, device: torch.device, *, warm_start: bool) -> Components:
+    """The real model (ivf.models.load, `--init` weights when warm_start), augmented data set and loss of a config."""
+    import ivf.losses
+    import ivf.models
+    from ivf.data.augment import AugmentConfig, Augmentor
+    from ivf.data.datasets import build_dataset
+    from ivf.models.checkpoint import save_checkpoint
+
+    # fp32 weights; the trainer's autocast supplies the mixed precision
+    model = ivf.models.load(config.model, checkpoint=config.init if warm_start else None, device=str(device),
+                            size=config.size, precision="fp32")
+    augment = Augmentor(AugmentConfig(crop=config.crop, max_disp=config.max_disp))
+    dataset = build_dataset(config.data, augment=augment, seed=config.seed, max_disp=config.max_disp)
+    loss_fn = functools.partial(ivf.losses.model_loss, max_disp=config.max_disp, gamma=config.gamma)
+    return Components(model=model, dataset=dataset, loss_fn=loss_fn, save_model=save_checkpoint)
+
+
+def freeze_batchnorm2d(model: nn.Module) -> None:
+    """IGEV's freeze_bn: only nn.BatchNorm2d layers in eval mode (running statistics fixed; their affine
+    parameters still train); BatchNorm3d in the hourglass keeps training."""
+    for module in model.modules():
+        if isinstance(module, nn.BatchNorm2d):
+            module.eval()
+
+
+def make_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig, at_step: int = 0):
+    """IGEV's OneCycleLR (max_lr=lr, total steps+100, 1 % warm-up, linear anneal), advanced to `at_step`."""
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=config.lr, total_steps=config.steps + 100, pct_start=0.01, cycle_momentum=False,
+        anneal_strategy="linear")
+    with warnings.catch_warnings():  # "scheduler.step() before optimizer.step()" is expected here
+        warnings.simplefilter("ignore")
+        for _ in range(at_step):
+            scheduler.step()
+    return scheduler
+
+
+class TrainStep(nn.Module):
+    """Forward + loss under autocast, as one module so DDP sees a plain (loss, epe) output.
+
+    batch: left/right/left_degraded B,3,H,W 0..255, disp B,1,H,W (NaN invalid), valid B,1,H,W bool.
+    Returns the scalar loss (float32) and the EPE as a 0-dim tensor (no host sync).
+    """
+
+    def __init__(self, model: nn.Module, loss_fn: LossFn, iters: int, precision: str, device: torch.device):
+        super().__init__()
+        self.model = model
+        self.loss_fn = loss_fn
+        self.iters = iters
+        self.device_type = device.type
+        self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        disp = batch["disp"]
+        valid = batch["valid"].bool() & torch.isfinite(disp)  # B,1,H,W
+        gt = torch.nan_to_num(disp, nan=0.0)  # B,1,H,W; NaN would poison masked means
+        with torch.autocast(self.device_type, dtype=self.amp_dtype or torch.float32,
+                            enabled=self.amp_dtype is not None):
+            pred = self.model(batch["left"], batch["right"], iters=self.iters,
+                              left_degraded=batch.get("left_degraded"))
+            loss, metrics = self.loss_fn(self.model.name, pred, gt, valid)
+        epe = metrics.get("epe", float("nan"))
+        epe = epe.detach().float() if torch.is_tensor(epe) else torch.tensor(float(epe), device=loss.device)
+        return loss.float(), epe
+
+
+class StopRequest:
+    """SIGINT/SIGTERM handler: the first signal asks the loop to finish the current step, save and exit.
+
+    A repeated signal more than 2 s later aborts at once (KeyboardInterrupt; the last checkpoint stays intact);
+    repeats within 2 s are ignored, because torchrun forwards the terminal's Ctrl-C to workers that already got it.
+    """
+
+    def __init__(self, announce: Callable[[str], None]):
+        self.requested = False
+        self._first_at = 0.0
+        self._previous: dict[int, Any] = {}
+        self._announce = announce
+
+    def _handle(self, signum: int, _frame) -> None:
+        if not self.requested:
+            self.requested, self._first_at = True, time.monotonic()
+            self._announce(f"{signal.Signals(signum).name}: finishing this step, saving, then exiting "
+                           "(signal again to abort without saving)")
+        elif time.monotonic() - self._first_at > 2.0:
+            self.restore()
+            raise KeyboardInterrupt
+
+    def __enter__(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+    def __exit__(self, *exc) -> None:
+        self.restore()
+
+
+def hardware_string(ctx: DistContext, threads: int) -> str:
+    """e.g. '2 x NVIDIA H100 80GB HBM3' or 'Intel(R) Xeon(R) Processor, 2 threads x 1 process'."""
+    if ctx.device.type == "cuda":
+        return f"{ctx.world_size} x {torch.cuda.get_device_name(ctx.device)}"
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    procs = f"{ctx.world_size} process{'es' if ctx.world_size > 1 else ''}"
+    return f"{cpu}, {threads} thread{'s' if threads > 1 else ''} x {procs}"
+
+
+def git_commit() -> str | None:
+    """The ivf source tree's commit hash (with '+dirty' for uncommitted changes), or None without git."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=5)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def _copy_atomic(src: Path, dst: Path) -> None:
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+def _default_threads(ctx: DistContext) -> int:
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // ctx.local_world_size)
+
+
+class Trainer:
+    """One run of `config` on this process (one rank of a DDP world, or alone). Use `train()`."""
+
+    def __init__(self, config: TrainConfig, ctx: DistContext, components: Components | None = None):
+        self.config, self.ctx = config, ctx
+        self.out = Path(config.out)
+        self.precision = config.resolved_precision
+        self.threads = config.threads or _default_threads(ctx)
+        torch.set_num_threads(self.threads)
+        if ctx.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+        prior = self._read_prior()
+        torch.manual_seed(config.seed + ctx.rank)
+        components = components or build_components(config, ctx.device, warm_start=prior is None)
+        self.components = components
+        self.model = components.model.to(ctx.device)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay,
+                                           eps=config.adam_eps, foreach=True)
+        self.scaler = torch.amp.GradScaler(ctx.device.type, enabled=self.precision == "fp16")
+        self.step, self.samples_seen, self.wall_s = 0, 0, 0.0
+        self.last_saved_step: int | None = None
+        self.recent_losses: deque[float] = deque(maxlen=100)
+        self._rng_per_rank: list[dict[str, Any]] | None = None
+        if prior is None:
+            self.scheduler = make_scheduler(self.optimizer, config)
+        else:
+            self._load_prior(prior)
+        self.step_module: nn.Module = TrainStep(self.model, components.loss_fn, config.iters, self.precision,
+                                                ctx.device)
+        if ctx.distributed:
+            # find_unused_parameters: e.g. IVF's GRU1->GRU2 message encoders see no gradient with iters < phase2_start
+            self.step_module = nn.parallel.DistributedDataParallel(
+                self.step_module, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
+                find_unused_parameters=True)
+
+    # ----- resume -----
+    def _read_prior(self) -> dict[str, Any] | None:
+        """The state to resume from (None: a fresh run). Rank 0 reads it and sends it to the other ranks, so
+        only rank 0 needs to see --out (multi-node runs without a shared file system)."""
+        prior, problem = None, None
+        if self.ctx.is_main:
+            try:
+                prior = self._read_prior_file()
+            except UserError as exc:
+                problem = str(exc)
+        prior, problem = broadcast_object((prior, problem), self.ctx)
+        if problem is not None:
+            raise UserError(problem)
+        return prior
+
+    def _read_prior_file(self) -> dict[str, Any] | None:
+        has_state = (self.out / STATE_NAME).exists() or (self.out / PREV_STATE_NAME).exists()
+        if not self.config.resume:
+            if has_state:
+                raise UserError(f"{self.out} already holds a training state: pass --resume to continue it, "
+                                "or choose another --out")
+            return None
+        prior = load_training_state(self.out)
+        if prior is None:
+            self.say(f"no training state in {self.out}: starting from scratch")
+        elif self.config.init:
+            self.say("--init is ignored when resuming: the weights come from the training state")
+        return prior
+
+    def _load_prior(self, prior: dict[str, Any]) -> None:
+        old = TrainConfig.from_dict(prior["config"])
+        locked, changed = self.config.differences(old)
+        if locked:
+            raise UserError(f"cannot resume {self.out} with a different {', '.join(locked)}: "
+                            "start a new run (--out) and warm-start it with --init")
+        if changed:
+            self.say("resuming with changes (the continuation is no longer exact): " + "; ".join(changed))
+        self.model.load_state_dict(prior["model"])
+        self.step, self.samples_seen = int(prior["step"]), int(prior["samples_seen"])
+        self.wall_s = float(prior.get("wall_s", 0.0))
+        if prior.get("last_loss") is not None:
+            self.recent_losses.append(float(prior["last_loss"]))
+        self.last_saved_step = self.step
+        same_schedule = (old.lr, old.steps) == (self.config.lr, self.config.steps)
+        if same_schedule:
+            self.scheduler = make_scheduler(self.optimizer, self.config)
+            self.optimizer.load_state_dict(prior["optimizer"])
+            self.scheduler.load_state_dict(prior["scheduler"])
+        else:
+            # the new schedule, at the step it would have reached (OneCycle overwrites the groups' lr keys)
+            self.say(f"learning-rate schedule rebuilt for lr {self.config.lr:g} over {self.config.steps} steps "
+                     f"(was {old.lr:g} over {old.steps}), continuing at step {self.step}")
+            self.optimizer.load_state_dict(prior["optimizer"])
+            self.scheduler = make_scheduler(self.optimizer, self.config, at_step=min(self.step, self.config.steps))
+        if self.scaler.is_enabled() and prior.get("scaler"):
+            self.scaler.load_state_dict(prior["scaler"])
+        rng = prior.get("rng") or []
+        if len(rng) == self.ctx.world_size and int(prior.get("world_size", 1)) == self.ctx.world_size:
+            self._rng_per_rank = rng
+        else:
+            self.say(f"the state was written by {len(rng)} process(es), this run has {self.ctx.world_size}: "
+                     "random states are reseeded (the data order continues)")
+        if int(prior.get("dataset_len", -1)) != len(self.components.dataset):
+            self.say(f"the data set has {len(self.components.dataset)} items, the state's had "
+                     f"{prior.get('dataset_len')}: the sample order differs from the original run's")
+
+    # ----- output -----
+    def say(self, message: str) -> None:
+        """A notice from rank 0, on stderr (kept apart from the progress bar)."""
+        if self.ctx.is_main:
+            from tqdm import tqdm
+
+            tqdm.write(f"ivf train: {message}", file=sys.stderr)
+
+    def _loader(self) -> DataLoader:
+        cfg, ctx = self.config, self.ctx
+        sampler = SampleStream(len(self.components.dataset), seed=cfg.seed, start=self.samples_seen,
+                               batch=cfg.batch, rank=ctx.rank, world_size=ctx.world_size)
+        return DataLoader(
+            SeededSamples(self.components.dataset), batch_size=cfg.batch, sampler=sampler,
+            num_workers=cfg.workers, collate_fn=collate_samples, pin_memory=ctx.device.type == "cuda",
+            persistent_workers=cfg.workers > 0, worker_init_fn=worker_init if cfg.workers > 0 else None,
+            prefetch_factor=2 if cfg.workers > 0 else None,
+            generator=torch.Generator())  # own generator: creating the iterator must not draw from the global RNG
+
+    def _meta(self) -> dict[str, Any]:
+        cfg = self.config
+        return {
+            "data": cfg.data, "steps": self.step, "batch": cfg.batch, "world_size": self.ctx.world_size,
+            "crop": list(cfg.crop), "iters": cfg.iters, "lr": cfg.lr, "precision": self.precision,
+            "seed": cfg.seed, "size": cfg.size, "samples_seen": self.samples_seen, "wall_s": round(self.wall_s, 3),
+            "hardware": hardware_string(self.ctx, self.threads), "final_loss": self.last_loss,
+            "commit": git_commit(), "init": cfg.init,
+            "saved_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        }
+
+    @property
+    def last_loss(self) -> float | None:
+        """Mean loss of the last (up to) 100 steps."""
+        return sum(self.recent_losses) / len(self.recent_losses) if self.recent_losses else None
+
+    def save(self) -> None:
+        """Write state.pt (+ state_prev.pt) and model.pt, and a milestone copy at --keep-at steps.
+
+        Collective under DDP: every rank contributes its RNG state; only rank 0 writes.
+        """
+        rng_all = gather_objects(capture_rng(self.ctx.device), self.ctx)
+        if self.ctx.is_main:
+            save_training_state(self.out, {
+                "step": self.step, "samples_seen": self.samples_seen, "wall_s": self.wall_s,
+                "last_loss": self.last_loss, "config": self.config.to_dict(),
+                "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(),
+                "rng": rng_all, "world_size": self.ctx.world_size, "dataset_len": len(self.components.dataset),
+            })
+            self.components.save_model(self.out / MODEL_NAME, self.model, self._meta())
+            if self.step in self.config.keep_at:
+                _copy_atomic(self.out / MODEL_NAME, self.out / f"model_step{self.step:06d}.pt")
+        self.last_saved_step = self.step
+        barrier(self.ctx)
+
+    # ----- the loop -----
+    def _one_step(self, batch: dict[str, torch.Tensor], stop: StopRequest) -> tuple[float, float, bool]:
+        """One optimizer step. Returns (loss, epe, stop flag) averaged/agreed over the ranks."""
+        device = self.ctx.device
+        batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+        self.optimizer.zero_grad(set_to_none=True)
+        loss, epe = self.step_module(batch)
+        self.scaler.scale(loss).backward()
+        self.scaler.unscale_(self.optimizer)
+        grad_norm = nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip, foreach=True)
+        stats = torch.stack([loss.detach(), epe, grad_norm.float().to(device),
+                             torch.tensor(float(stop.requested), device=device)])
+        loss_v, epe_v, norm_v, stop_v = (all_reduce_sum(stats, self.ctx) / self.ctx.world_size).tolist()
+        if not math.isfinite(loss_v) or (not self.scaler.is_enabled() and not math.isfinite(norm_v)):
+            what = "loss" if not math.isfinite(loss_v) else "gradient norm"
+            kept = (f"the last good checkpoint (step {self.last_saved_step}) in {self.out} is kept"
+                    if self.last_saved_step else "no checkpoint had been written yet")
+            raise NonFiniteLossError(
+                f"the {what} became {loss_v if what == 'loss' else norm_v} at step {self.step + 1}: training "
+                f"stopped before updating the weights; {kept}. Resume it (--resume) with a lower --lr "
+                f"(now {self.config.lr:g}) or with --precision fp32 (now {self.precision}).")
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        return loss_v, epe_v, stop_v > 0
+
+    def run(self, stop_at: int | None = None,
+            on_step: Callable[[Trainer, dict[str, float]], None] | None = None) -> TrainResult:
+        """Train until config.steps (or `stop_at`, or a signal), saving on the way and at the end."""
+        cfg, ctx = self.config, self.ctx
+        if self.step >= cfg.steps:
+            self.say(f"{self.out} is already at step {self.step} of {cfg.steps}: nothing to do")
+            return TrainResult(self.step, False, self.out, self.last_loss or float("nan"))
+        from tqdm import tqdm
+
+        log = CsvLog(self.out / LOG_NAME, resume_step=self.step) if ctx.is_main else None
+        self.model.train()
+        freeze_batchnorm2d(self.model)
+        loader_iter = iter(self._loader())
+        if self._rng_per_rank is not None:  # after building everything, so nothing above shifts the streams
+            restore_rng(self._rng_per_rank[ctx.rank], ctx.device)
+        bar = tqdm(total=cfg.steps, initial=self.step, disable=not (ctx.is_main and cfg.progress),
+                   dynamic_ncols=True, mininterval=1.0, desc=f"train {cfg.model}-{cfg.size}")
+        sums = {"loss": 0.0, "epe": 0.0, "n": 0}
+        interrupted = False
+        session_start = last_log = last_tick = time.perf_counter()
+        wall_at_start = self.wall_s
+        try:
+            with StopRequest(self.say) as stop:
+                while self.step < cfg.steps:
+                    loss_v, epe_v, stop_now = self._one_step(next(loader_iter), stop)
+                    self.step += 1
+                    self.samples_seen += cfg.batch * ctx.world_size
+                    now = time.perf_counter()
+                    step_s, last_tick = now - last_tick, now
+                    self.wall_s = wall_at_start + (now - session_start)
+                    self.recent_losses.append(loss_v)
+                    sums["loss"] += loss_v
+                    sums["epe"] += epe_v
+                    sums["n"] += 1
+                    lr = self.scheduler.get_last_lr()[0]
+                    bar.set_postfix(loss=f"{loss_v:.3f}", epe=f"{epe_v:.3f}", lr=f"{lr:.2e}",
+                                    s_step=f"{step_s:.2f}", refresh=False)
+                    bar.update(1)
+                    if log is not None and (self.step % cfg.log_every == 0 or self.step == cfg.steps):
+                        n = sums["n"]
+                        log.append(self.step, sums["loss"] / n, sums["epe"] / n, lr, (now - last_log) / n,
+                                   self.wall_s)
+                        sums, last_log = {"loss": 0.0, "epe": 0.0, "n": 0}, now
+                    if on_step is not None:
+                        on_step(self, {"step": self.step, "loss": loss_v, "epe": epe_v, "lr": lr})
+                    # alone, a signal that came after this step's sync stops now; under DDP the ranks agree on
+                    # it at the next step's reduction
+                    stop_now = stop_now or (stop.requested and not ctx.distributed)
+                    interrupted = stop_now or (stop_at is not None and self.step >= stop_at)
+                    if (interrupted or self.step % cfg.ckpt_every == 0 or self.step in cfg.keep_at
+                            or self.step == cfg.steps):
+                        self.save()
+                    if interrupted:
+                        self.say(f"stopped at step {self.step}; continue with --resume")
+                        break
+        finally:
+            bar.close()
+        return TrainResult(self.step, interrupted, self.out, self.last_loss or float("nan"))
+
+
+def train(config: TrainConfig, components: Components | None = None, *, stop_at: int | None = None,
+          on_step: Callable[[Trainer, dict[str, float]], None] | None = None) -> TrainResult:
+    """Run `config` (joining the torchrun process group when launched by torchrun) and return where it ended.
+
+    components: the model/data/loss to train (default: built from the config); stop_at: stop and save after
+    this step as a signal would; on_step(trainer, {"step", "loss", "epe", "lr"}) is called after every step.
+    """
+    ctx = init_distributed(config.device)
+    try:
+        result = Trainer(config, ctx, components).run(stop_at=stop_at, on_step=on_step)
+    except BaseException:
+        shutdown_distributed(ctx, wait=False)  # no barrier: a rank that failed alone must not hang the others
+        raise
+    shutdown_distributed(ctx)
+    return result

@@ -1,0 +1,367 @@
+"""app.handlers called directly on a tiny pair: the streamed run, its .rrd, the cache, the probe, the sweep and
+every bad input of issue 6 §5. Networks are replaced by a tiny fake that follows the model contract."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from app import handlers
+from app.samples import discover
+from app.session import Pair, RunSettings, Session
+from ivf.errors import UserError
+from ivf.io import Calibration, write_image
+from ivf.prediction import IterationRecord, Prediction
+
+pytest.importorskip("rerun")
+from rerun.chunk import RrdReader  # noqa: E402
+
+H, W, D_TRUE = 64, 96, 4.0
+torch.set_num_threads(1)
+
+
+class FakeNet(torch.nn.Module):
+    """Contract-shaped stand-in for a network: converging disparities, two phases, peaks, cost volumes whose
+    distributions get flatter when the right view is degraded (so DD > 0)."""
+
+    def __init__(self, name: str = "ivf", phase2_start: int = 3, **_):
+        super().__init__()
+        self.name, self.phase2_start = name, phase2_start
+        self.weight = torch.nn.Parameter(torch.zeros(1))
+        self.calls = 0
+
+    def forward(self, left, right, *, iters, trace=False, left_degraded=None, on_iteration=None):
+        self.calls += 1
+        b, _, h, w = left.shape
+        records = []
+        for i in range(1, iters + 1):
+            d = torch.full((b, 1, h, w), D_TRUE * (1 - 0.5 ** i))
+            rec = IterationRecord(i, 1 if i < self.phase2_start else 2, d, d + 0.1,
+                                  torch.full((b, 3, h // 4, w // 4), D_TRUE), torch.full((b, 3, h // 4, w // 4), 1 / 3),
+                                  12 if i < 4 else 4)
+            if on_iteration is not None:
+                on_iteration(rec)
+            records.append(rec)
+        vols = self.cost_volumes(left, right)
+        return Prediction(disparity=d, trace=records if trace else None,
+                          volumes={k: F.log_softmax(v, 1) for k, v in vols.items()} if trace else None)
+
+    def cost_volumes(self, left, right, left_degraded=None):
+        b, _, h, w = left.shape
+        levels = torch.arange(12, dtype=torch.float32).view(1, 12, 1, 1) * 4
+        sharp = 1.0 if right.shape[-1] == w else 0.3
+        logits = (-sharp * (levels - D_TRUE) ** 2 / 4).expand(b, 12, h // 4, w // 4).clone()
+        return {"cor": logits, "cat": 0.8 * logits}
+
+
+def factory(name, checkpoint=None, device="cpu", size="small", precision="fp32", **overrides):
+    if name == "sgbm":
+        from ivf.models.sgbm import build_sgbm
+
+        return build_sgbm()
+    if checkpoint is not None and "bad" in str(checkpoint):
+        raise RuntimeError("Error(s) in loading state_dict: Missing key(s) in state_dict: \"cnet.conv1.weight\"")
+    return FakeNet(name, **overrides)
+
+
+def texture(h: int, w: int, seed: int = 0) -> np.ndarray:
+    tex = cv2.GaussianBlur(np.random.default_rng(seed).uniform(0, 255, (h, w, 3)).astype(np.float32), (0, 0), 1.5)
+    return np.clip((tex - tex.mean()) * 4 + 128, 0, 255).astype(np.uint8)
+
+
+def tiny_pair(calib: bool = True) -> Pair:
+    """Right view = left shifted so x_right = x_left - 4 (d = 4 px everywhere)."""
+    tex = texture(H, W + 16)
+    left, right = tex[:, 8:8 + W].copy(), tex[:, 12:12 + W].copy()
+    cal = Calibration(fx=50.0, fy=50.0, cx=47.5, cy=31.5, baseline=0.1, width=W, height=H) if calib else None
+    return Pair("tiny", left, right, np.full((H, W), D_TRUE, np.float32), cal)
+
+
+@pytest.fixture()
+def session(tmp_path, monkeypatch):
+    monkeypatch.setattr(handlers, "STREAM_EVERY_S", 0.0)  # stream every iteration
+    return Session(tmp_path / "runs", model_factory=factory)
+
+
+def settings(**kw) -> RunSettings:
+    base = dict(models=("sgbm", "ivf"), factor=2.0, color="gray", iters=6, phase2_start=3, probe=(40, 20))
+    base.update(kw)
+    return RunSettings(**base)
+
+
+def entity_rows(path, entity, component):
+    out = []
+    for ch in RrdReader(str(path)).stream().filter(content=entity).to_chunks():
+        if ch.entity_path != entity:
+            continue
+        rb = ch.to_record_batch()
+        if component in rb.schema.names:
+            idx = [n for n in rb.schema.names if (rb.schema.field(n).metadata or {}).get(b"rerun:kind") == b"index"]
+            for i, v in enumerate(rb.column(component).to_pylist()):
+                out.append(({n: rb.column(n)[i].as_py() for n in idx}, v))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ the run
+def test_run_streams_in_order_and_writes_the_rrd(session):
+    pair = tiny_pair()
+    updates = list(handlers.run_stream(session, pair, settings()))
+    stages = [(u.stage, u.model) for u in updates]
+    assert stages[0] == ("inputs", None) and updates[-1].done and stages[-1] == ("done", None)
+    sgbm_done = stages.index(("model_done", "sgbm"))
+    iters = [u.iteration for u in updates if u.stage == "iteration" and u.model == "ivf"]
+    assert iters == [1, 2, 3, 4, 5, 6] and sgbm_done < stages.index(("iteration", "ivf"))
+    assert [r["model"] for r in updates[-1].metrics] == ["sgbm", "ivf"]
+
+    rrd = RrdReader(str(session.run(updates[-1].run_id).rrd_path))
+    ents = {ch.entity_path for ch in rrd.stream().to_chunks()}
+    for e in ["/inputs/left", "/inputs/right", "/inputs/right_up", "/inputs/left_degraded", "/models/sgbm/disparity",
+              "/models/ivf/disparity", "/models/ivf/error", "/world/camera", "/world/ivf/points", "/world/gt/points",
+              "/metrics"] + [f"/models/ivf/probe/{v}/{c}" for v in ("cor", "cat") for c in ("ideal", "asym", "degraded")]:
+        assert e in ents, e
+    path = session.run(updates[-1].run_id).rrd_path
+    p1 = sorted(ix["iteration"] for ix, _ in entity_rows(path, "/models/ivf/iterations/gru2_cat/phase1/disparity",
+                                                           "DepthImage:buffer"))
+    p2 = sorted(ix["iteration"] for ix, _ in entity_rows(path, "/models/ivf/iterations/gru1_cor/phase2/disparity",
+                                                           "DepthImage:buffer"))
+    assert p1 == [1, 2] and p2 == [3, 4, 5, 6]  # `iters` steps, split at phase2_start
+    (_, positions), = entity_rows(path, "/world/ivf/points", "Points3D:positions")
+    pts = np.asarray(positions, np.float32)
+    assert len(pts) == H * W and np.isfinite(pts).all()  # d = 3.94 px > 0 everywhere: every pixel is a point
+    np.testing.assert_allclose(pts[:, 2], 50 * 0.1 / (D_TRUE * (1 - 0.5 ** 6)), rtol=1e-5)
+
+
+def test_downloads_are_written(session):
+    from ivf.io import read_kitti_disparity, read_pfm
+
+    final = list(handlers.run_stream(session, tiny_pair(), settings()))[-1]
+    names = {p.rsplit("/", 1)[-1] for p in final.files}
+    assert {"ivf_disparity.pfm", "ivf_disparity_16bit.png", "ivf_cloud.ply", "sgbm_cloud.ply"} <= names
+    pfm = read_pfm(next(p for p in final.files if p.endswith("ivf_disparity.pfm")))
+    np.testing.assert_allclose(pfm, D_TRUE * (1 - 0.5 ** 6))
+    png = read_kitti_disparity(next(p for p in final.files if p.endswith("ivf_disparity_16bit.png")))
+    np.testing.assert_allclose(png, D_TRUE * (1 - 0.5 ** 6), atol=1 / 256)
+    assert any(p.endswith(".rrd") for p in final.files)
+
+
+def test_results_are_cached_per_pair_degradation_model_iters(session):
+    pair = tiny_pair()
+    list(handlers.run_stream(session, pair, settings()))
+    calls = session.forward_calls
+    again = list(handlers.run_stream(session, pair, settings()))
+    assert session.forward_calls == calls  # nothing ran again
+    assert [r["cached"] for r in again[-1].metrics] == ["yes", "yes"]
+    assert [u.iteration for u in again if u.stage == "iteration"] == [1, 2, 3, 4, 5, 6]  # replayed to Rerun too
+    list(handlers.run_stream(session, pair, settings(iters=5)))
+    assert session.forward_calls == calls + 1  # ivf at 5 iterations is new; SGBM is not iterative
+    list(handlers.run_stream(session, pair, settings(factor=3.0)))
+    assert session.forward_calls == calls + 3  # a new degradation: both again
+
+
+def test_probe_answers_from_the_cache_without_running(session):
+    final = list(handlers.run_stream(session, tiny_pair(), settings()))[-1]
+    calls = session.forward_calls
+    p = handlers.probe_run(session, final.run_id, 70, 50)
+    assert session.forward_calls == calls
+    assert (p.x, p.y) == (70, 50)
+    dd = p.dd["ivf"]
+    assert dd["cor"]["asym"] > 0 and dd["cat"]["degraded"] > 0  # flatter costs for the small right view
+    series = {r["series"] for r in p.rows}
+    assert {"ivf cor ideal", "ivf cor asym", "ivf cat degraded"} <= series
+    probs = [r["probability"] for r in p.rows if r["series"] == "ivf cor ideal"]
+    assert np.isclose(sum(probs), 1.0, atol=1e-5)
+    disps = [r["disparity"] for r in p.rows if r["series"] == "ivf cor ideal"]
+    assert disps[int(np.argmax(probs))] == D_TRUE  # real disparity values on the x axis
+    probe_rrd = session.run(final.run_id).out_dir / "probe_70_50.rrd"
+    assert probe_rrd.is_file()
+    with pytest.raises(UserError, match="outside"):
+        handlers.probe_run(session, final.run_id, W + 5, 0)
+    with pytest.raises(UserError, match="press Run"):
+        handlers.probe_run(session, "no-such-run", 1, 1)
+
+
+def test_sgbm_only_run_has_no_iterations(session):
+    final = list(handlers.run_stream(session, tiny_pair(), settings(models=("sgbm",))))[-1]
+    assert final.metrics[0]["EPE"] < 1.0  # SGBM solves a pure shift
+    assert "no network" in final.probe.markdown
+
+
+def test_without_calibration_an_assumed_camera_is_announced(session):
+    final = list(handlers.run_stream(session, tiny_pair(calib=False), settings(models=("sgbm",))))[-1]
+    assert any("assumed camera" in w for w in final.warnings)
+
+
+def test_real_asymmetric_input_is_used_as_given(session):
+    from ivf.degradation import Degradation, degrade
+
+    pair = tiny_pair()
+    small = degrade(pair.right, Degradation(factor=2, color="gray"))
+    asym = Pair("asym", pair.left, small, pair.gt, pair.calib)
+    prep = handlers.prepare_inputs(asym, settings(factor=5.0, color="rgb"))
+    assert not prep.simulated and prep.spec.factor == 2 and prep.spec.color == "gray"
+    assert prep.right_original is None and prep.right_up.shape == pair.left.shape
+    final = list(handlers.run_stream(session, asym, settings()))[-1]
+    assert any("already asymmetric" in w for w in final.warnings)
+    assert "ideal" not in session.run(final.run_id).results["ivf"].case_volumes
+
+
+def test_sweep_streams_rows_and_needs_gt(session):
+    ups = list(handlers.sweep_stream(session, tiny_pair(), settings(), factors=(1, 2)))
+    final = ups[-1]
+    assert final.done and len(final.rows) == 4 and len(ups) == 6  # start + one per row + done
+    assert [(r["model"], r["factor"]) for r in final.rows] == [("sgbm", 1.0), ("ivf", 1.0), ("sgbm", 2.0), ("ivf", 2.0)]
+    ents = {ch.entity_path for ch in RrdReader(final.rrd).stream().to_chunks()}
+    assert {"/sweep/epe/sgbm", "/sweep/epe/ivf", "/sweep/d1/sgbm"} <= ents
+    no_gt = tiny_pair()
+    no_gt.gt = None
+    with pytest.raises(UserError, match="ground truth"):
+        list(handlers.sweep_stream(session, no_gt, settings()))
+
+
+# ------------------------------------------------------------------------------------------------ checks
+def test_clean_pair_has_no_warnings():
+    pair = tiny_pair()
+    assert handlers.pair_warnings(pair.left, pair.right) == []
+
+
+def test_swapped_pair_is_flagged():
+    pair = tiny_pair()
+    warnings = handlers.pair_warnings(pair.right, pair.left)
+    assert any("swapped" in w for w in warnings)
+
+
+def test_unrectified_pair_is_flagged():
+    tex = texture(160, 240, seed=3)
+    left, right = tex[10:138, 10:202], tex[16:144, 6:198]  # d = 4 px; right content 6 px higher
+    assert handlers.vertical_offset(left, right) == pytest.approx(-6, abs=1)
+    assert handlers.vertical_offset(right, left) == pytest.approx(6, abs=1)
+    assert any("unrectified" in w for w in handlers.pair_warnings(left, right))
+    assert abs(handlers.vertical_offset(tex[10:138, 10:202], tex[10:138, 6:198])) < 1
+
+
+# ------------------------------------------------------------------------------------------------ bad input
+@pytest.fixture()
+def files(tmp_path):
+    pair = tiny_pair()
+    d = tmp_path / "up"
+    d.mkdir()
+    write_image(d / "left.png", pair.left)
+    write_image(d / "right.png", pair.right)
+    np.save(d / "gt.npy", pair.gt)
+    (d / "calib.json").write_text(json.dumps({"fx": 50, "fy": 50, "cx": 47.5, "cy": 31.5, "baseline": 0.1,
+                                              "doffs": 0, "resolution": [W, H]}))
+    return d
+
+
+def test_upload_pair_loads(files):
+    pair = handlers.load_upload_pair(files / "left.png", files / "right.png", files / "gt.npy", files / "calib.json")
+    assert pair.left.shape == (H, W, 3) and pair.gt.shape == (H, W) and pair.calib.fx == 50
+
+
+def test_non_image_upload(files):
+    (files / "notes.png").write_text("this is not an image")
+    with pytest.raises(UserError, match="not an image"):
+        handlers.load_upload_pair(files / "notes.png", files / "right.png")
+
+
+def test_empty_upload(files):
+    (files / "empty.png").write_bytes(b"")
+    with pytest.raises(UserError, match="empty"):
+        handlers.load_upload_pair(files / "left.png", files / "empty.png")
+
+
+def test_tiny_image(files):
+    write_image(files / "dot.png", np.zeros((4, 4, 3), np.uint8))
+    with pytest.raises(UserError, match="at least 16x16"):
+        handlers.load_upload_pair(files / "dot.png", files / "dot.png")
+
+
+def test_upload_size_limit(files):
+    with pytest.raises(UserError, match="limit"):
+        handlers.load_upload_pair(files / "left.png", files / "right.png", max_upload_bytes=100)
+
+
+def test_missing_right_image(files):
+    with pytest.raises(UserError, match="no right image"):
+        handlers.load_upload_pair(files / "left.png", None)
+
+
+def test_aspect_ratio_mismatch(files):
+    write_image(files / "wide.png", texture(40, 96))
+    with pytest.raises(UserError, match="same field of view"):
+        handlers.load_upload_pair(files / "left.png", files / "wide.png")
+
+
+def test_gt_of_the_wrong_size(files):
+    np.save(files / "gt_small.npy", np.ones((H // 2, W // 2), np.float32))
+    with pytest.raises(UserError, match="ground truth is 48x32"):
+        handlers.load_upload_pair(files / "left.png", files / "right.png", files / "gt_small.npy")
+
+
+def test_corrupt_gt(files):
+    (files / "bad.npy").write_bytes(b"\x93NUMPY garbage")
+    with pytest.raises(UserError, match="ground truth|not a readable"):
+        handlers.load_upload_pair(files / "left.png", files / "right.png", files / "bad.npy")
+
+
+@pytest.mark.parametrize("text, match", [("{not json", "not valid JSON"), ('{"fx": 50}', "lacks fx"),
+                                         ("width=5\n", "not a Middlebury calib.txt")])
+def test_malformed_calibration(files, text, match):
+    (files / "calib_bad.json").write_text(text)
+    with pytest.raises(UserError, match=match):
+        handlers.load_upload_pair(files / "left.png", files / "right.png", calib=files / "calib_bad.json")
+
+
+def test_huge_image_is_downscaled_with_a_notice(files):
+    pair = handlers.load_upload_pair(files / "left.png", files / "right.png", files / "gt.npy", files / "calib.json",
+                                     max_pixels=H * W // 4)
+    assert pair.left.shape[:2] == (H // 2, W // 2) and pair.right.shape[:2] == (H // 2, W // 2)
+    np.testing.assert_allclose(pair.gt, D_TRUE / 2)  # disparities shrink with the image
+    assert pair.calib.fx == pytest.approx(25.0) and pair.calib.width == W // 2
+    assert any("downscaled" in n for n in pair.notices)
+
+
+def test_checkpoint_that_does_not_fit(session, tmp_path):
+    bad = tmp_path / "bad_ckpt.pt"
+    bad.write_bytes(b"x")
+    session.set_checkpoint("ivf", bad)
+    with pytest.raises(UserError, match="does not fit 'ivf'.*cnet.conv1.weight"):
+        list(handlers.run_stream(session, tiny_pair(), settings()))
+    session.set_checkpoint("ivf", None)  # the next request works again
+    assert list(handlers.run_stream(session, tiny_pair(), settings()))[-1].done
+
+
+def test_bad_settings():
+    with pytest.raises(UserError, match="iterations"):
+        RunSettings(iters=0)
+    with pytest.raises(UserError, match="unknown model"):
+        RunSettings(models=("raft9",))
+    with pytest.raises(UserError, match="at least one model"):
+        RunSettings(models=())
+    with pytest.raises(UserError, match="factor"):
+        RunSettings(factor=0.5)
+    with pytest.raises(UserError, match="JPEG"):
+        RunSettings(jpeg_quality=101)
+    with pytest.raises(UserError, match="x, y"):
+        handlers.parse_probe("12")
+
+
+# ------------------------------------------------------------------------------------------------ samples
+def test_samples_are_discovered_and_load(tmp_path):
+    pair = tiny_pair()
+    scene = tmp_path / "samples" / "tiny_scene"
+    scene.mkdir(parents=True)
+    write_image(scene / "left.png", pair.left)
+    write_image(scene / "right.png", pair.right)
+    np.save(scene / "disp.npy", pair.gt)
+    (scene / "SOURCE.md").write_text("# tiny\n\n- Dataset: Synthetic test\n- Licence / terms: CC0\n- Citation: none\n")
+    (tmp_path / "samples" / "not_a_scene").mkdir()
+    found = discover(tmp_path / "samples")
+    assert [s.name for s in found] == ["tiny_scene"]
+    assert found[0].licence == "CC0" and found[0].has_gt and not found[0].has_calib
+    loaded = handlers.load_sample_pair(found[0])
+    assert loaded.gt.shape == (H, W) and loaded.licence == "CC0"

@@ -1,0 +1,273 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from ivf.errors import UserError
+from ivf.io import (Calibration, Scene, find_scenes, load_calibration, load_scene, read_disparity, read_image,
+                    read_kitti_disparity, read_middlebury_calib, read_pfm, save_scene, write_image,
+                    write_kitti_disparity, write_pfm)
+
+# ------------------------------------------------------------------------------------------------ PFM
+
+
+@pytest.mark.parametrize("shape", [(5, 7), (4, 6, 3)])
+def test_pfm_round_trip_bit_exact(tmp_path, shape):
+    a = np.random.default_rng(0).normal(size=shape).astype(np.float32)
+    a.flat[3] = np.nan
+    a.flat[5] = np.inf
+    write_pfm(tmp_path / "a.pfm", a)
+    b = read_pfm(tmp_path / "a.pfm")
+    assert b.dtype == np.float32 and b.shape == shape
+    assert a.tobytes() == b.tobytes()
+
+
+def test_pfm_rows_are_stored_bottom_up(tmp_path):
+    a = np.array([[1, 2], [3, 4]], np.float32)  # top row 1 2
+    write_pfm(tmp_path / "a.pfm", a)
+    raw = (tmp_path / "a.pfm").read_bytes()
+    assert raw.startswith(b"Pf\n2 2\n-1\n")
+    data = np.frombuffer(raw[len(b"Pf\n2 2\n-1\n"):], "<f4")
+    assert data.tolist() == [3, 4, 1, 2]
+
+
+def test_pfm_big_endian_is_read(tmp_path):
+    body = np.array([[3, 4], [1, 2]], ">f4").tobytes()  # bottom row first
+    (tmp_path / "b.pfm").write_bytes(b"Pf\n2 2\n1.0\n" + body)
+    assert read_pfm(tmp_path / "b.pfm").tolist() == [[1, 2], [3, 4]]
+
+
+def test_pfm_rejects_other_files(tmp_path):
+    (tmp_path / "x.pfm").write_bytes(b"P6\n2 2\n255\n" + bytes(12))
+    with pytest.raises(UserError, match="not a PFM"):
+        read_pfm(tmp_path / "x.pfm")
+    (tmp_path / "t.pfm").write_bytes(b"Pf\n4 4\n-1\n" + bytes(8))
+    with pytest.raises(UserError, match="truncated"):
+        read_pfm(tmp_path / "t.pfm")
+
+
+# ---------------------------------------------------------------------------------------------- KITTI
+
+
+def test_kitti_round_trip_bit_exact(tmp_path):
+    rng = np.random.default_rng(1)
+    d = (rng.integers(1, 192 * 256, size=(6, 9)) / 256.0).astype(np.float32)
+    d[0, 0] = np.nan
+    d[1, 1] = 0.0  # 0 is invalid in KITTI's encoding
+    write_kitti_disparity(tmp_path / "d.png", d)
+    raw = cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_ANYDEPTH)
+    assert raw.dtype == np.uint16 and raw[0, 0] == 0 and raw[1, 1] == 0 and raw[2, 2] == round(d[2, 2] * 256)
+    back = read_kitti_disparity(tmp_path / "d.png")
+    expected = d.copy()
+    expected[1, 1] = np.nan
+    assert np.array_equal(back, expected, equal_nan=True)
+
+
+def test_kitti_tiny_positive_disparity_stays_valid(tmp_path):
+    write_kitti_disparity(tmp_path / "d.png", np.array([[0.001, 300.0]], np.float32))
+    back = read_kitti_disparity(tmp_path / "d.png")
+    assert back[0, 0] == pytest.approx(1 / 256) and back[0, 1] == pytest.approx(65535 / 256)
+
+
+def test_read_disparity_by_extension(tmp_path):
+    d = np.array([[1.5, np.nan], [np.inf, 4.0]], np.float32)
+    np.save(tmp_path / "d.npy", d)
+    write_pfm(tmp_path / "d.pfm", d)
+    for name in ("d.npy", "d.pfm"):
+        out = read_disparity(tmp_path / name)
+        assert np.array_equal(out, np.array([[1.5, np.nan], [np.nan, 4.0]], np.float32), equal_nan=True)
+    with pytest.raises(UserError, match="unknown disparity format"):
+        (tmp_path / "d.txt").write_text("1")
+        read_disparity(tmp_path / "d.txt")
+
+
+# --------------------------------------------------------------------------------------------- images
+
+
+def test_read_image_rgb_order_and_dtype(tmp_path):
+    bgr = np.zeros((3, 4, 3), np.uint8)
+    bgr[..., 0], bgr[..., 2] = 10, 200  # blue 10, red 200
+    cv2.imwrite(str(tmp_path / "c.png"), bgr)
+    img = read_image(tmp_path / "c.png")
+    assert img.dtype == np.uint8 and img.shape == (3, 4, 3)
+    assert img[0, 0].tolist() == [200, 0, 10]
+
+
+def test_read_image_16bit_is_float_0_255(tmp_path):
+    raw = np.array([[0, 65535, 257 * 100]], np.uint16)
+    cv2.imwrite(str(tmp_path / "g16.png"), raw)
+    img = read_image(tmp_path / "g16.png")
+    assert img.dtype == np.float32 and img.shape == (1, 3, 3)
+    np.testing.assert_allclose(img[0, :, 0], [0, 255, 100])
+
+
+def test_read_image_rgba_and_gray(tmp_path):
+    rgba = np.zeros((2, 2, 4), np.uint8)
+    rgba[..., :3], rgba[..., 3] = (30, 20, 10), 7  # BGRA on disk
+    cv2.imwrite(str(tmp_path / "a.png"), rgba)
+    assert read_image(tmp_path / "a.png")[0, 0].tolist() == [10, 20, 30]
+    cv2.imwrite(str(tmp_path / "g.png"), np.full((2, 3), 99, np.uint8))
+    assert read_image(tmp_path / "g.png").shape == (2, 3, 3)
+    assert read_image(tmp_path / "g.png", keep_gray=True).shape == (2, 3, 1)
+
+
+def test_read_image_applies_exif_orientation(tmp_path):
+    pil = pytest.importorskip("PIL.Image")
+    arr = np.zeros((20, 40, 3), np.uint8)
+    arr[:, :20] = 255  # left half white
+    img = pil.fromarray(arr)
+    exif = img.getexif()
+    exif[0x0112] = 6  # "rotate 90° clockwise to display"
+    img.save(tmp_path / "r.jpg", exif=exif, quality=95)
+    out = read_image(tmp_path / "r.jpg")
+    assert out.shape == (40, 20, 3)
+    assert out[5, 10].mean() > 200 and out[35, 10].mean() < 50  # white half is now on top
+
+
+def test_write_image_round_trip(tmp_path):
+    img = np.random.default_rng(0).integers(0, 256, size=(5, 6, 3), dtype=np.uint8)
+    write_image(tmp_path / "w.png", img)
+    assert np.array_equal(read_image(tmp_path / "w.png"), img)
+
+
+@pytest.mark.parametrize("case, message", [("missing", "not found"), ("empty", "empty"),
+                                           ("text", "not an image"), ("dir", "directory")])
+def test_read_image_bad_input(tmp_path, case, message):
+    path = tmp_path / "x.png"
+    if case == "empty":
+        path.write_bytes(b"")
+    elif case == "text":
+        path.write_text("this is not a picture")
+    elif case == "dir":
+        path.mkdir()
+    with pytest.raises(UserError, match=message) as info:
+        read_image(path, name="left image")
+    assert "left image" in str(info.value) and "\n" not in str(info.value)
+
+
+# ---------------------------------------------------------------------------------------- calibration
+
+MIDDLEBURY_CALIB = """cam0=[1038.018 0 322.037; 0 1038.018 243.393; 0 0 1]
+cam1=[1038.018 0 375.308; 0 1038.018 243.393; 0 0 1]
+doffs=53.271
+baseline=176.252
+width=718
+height=496
+ndisp=73
+"""
+
+
+def test_read_middlebury_calib(tmp_path):
+    (tmp_path / "calib.txt").write_text(MIDDLEBURY_CALIB)
+    c = read_middlebury_calib(tmp_path / "calib.txt")
+    assert (c.fx, c.fy, c.cx, c.cy) == (1038.018, 1038.018, 322.037, 243.393)
+    assert c.doffs == 53.271 and c.baseline == 176.252 and c.baseline_unit == "mm"
+    assert c.baseline_m == pytest.approx(0.176252) and (c.width, c.height) == (718, 496)
+    assert load_calibration(tmp_path / "calib.txt") == c
+
+
+def test_middlebury_doffs_from_cam1_when_missing(tmp_path):
+    (tmp_path / "calib.txt").write_text(MIDDLEBURY_CALIB.replace("doffs=53.271\n", ""))
+    assert read_middlebury_calib(tmp_path / "calib.txt").doffs == pytest.approx(375.308 - 322.037)
+
+
+def test_calibration_rescale_keeps_pixel_centres():
+    c = Calibration(fx=100, fy=90, cx=49.5, cy=29.5, baseline=0.5, doffs=10, width=100, height=60)
+    half = c.rescale(0.5, 0.5)
+    assert (half.fx, half.fy, half.doffs, half.width, half.height) == (50, 45, 5, 50, 30)
+    assert (half.cx, half.cy) == (24.5, 14.5)  # the image centre stays the centre
+    assert half.baseline == c.baseline
+    assert c.fit_to(50, 30) == half
+    with pytest.raises(UserError, match="not a resized copy"):
+        c.fit_to(50, 60)
+
+
+def test_calibration_json_round_trip_and_partial_fields():
+    c = Calibration(fx=320, fy=320, cx=320, cy=240, baseline=0.25, width=640, height=480)
+    assert Calibration.from_json(json.loads(json.dumps(c.to_json()))) == c
+    base = {"fx": 1246.7, "fy": None, "cx": None, "cy": None, "baseline": 160.0, "baseline_unit": "mm",
+            "doffs": 0.0, "resolution": [463, 370]}
+    partial = Calibration.from_json(base)
+    assert (partial.fy, partial.cx, partial.cy) == (1246.7, 231.0, 184.5)
+    assert Calibration.from_json({**base, "doffs": None}) is None  # depth would be wrong
+    assert Calibration.from_json({**base, "fx": None}) is None
+    assert Calibration.from_json({**base, "resolution": None}) is None  # no centre to assume
+    eth = Calibration.from_json({**base, "baseline_unit": "mm (Middlebury calib.txt convention)"})
+    assert eth.baseline_unit == "mm"
+    virtual = Calibration.from_json({**base, "baseline": 1.0, "baseline_unit": "Blender scene units"})
+    assert virtual.baseline_m == 1.0
+
+
+def test_calibration_rejects_bad_values():
+    with pytest.raises(UserError):
+        Calibration(fx=0, fy=1, cx=0, cy=0, baseline=1)
+    with pytest.raises(UserError, match="baseline unit"):
+        Calibration(fx=1, fy=1, cx=0, cy=0, baseline=1, baseline_unit="cm")
+
+
+def test_load_calibration_json_errors(tmp_path):
+    (tmp_path / "c.json").write_text("{not json")
+    with pytest.raises(UserError, match="not valid JSON"):
+        load_calibration(tmp_path / "c.json")
+    (tmp_path / "n.json").write_text(json.dumps({"fx": None, "baseline": None}))
+    with pytest.raises(UserError, match="no metric depth"):
+        load_calibration(tmp_path / "n.json")
+
+
+# --------------------------------------------------------------------------------------------- scenes
+
+
+def test_scene_save_load_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 256, size=(8, 10, 3), dtype=np.uint8)
+    disp = rng.uniform(1, 5, size=(8, 10)).astype(np.float32)
+    disp[0, 0] = np.nan
+    calib = Calibration(fx=10, fy=10, cx=4.5, cy=3.5, baseline=0.1, width=10, height=8)
+    save_scene(tmp_path / "s", Scene(name="s", left=left, right=left[:, ::-1].copy(), disp=disp, calib=calib))
+    scene = load_scene(tmp_path / "s")
+    assert np.array_equal(scene.left, left) and np.array_equal(scene.disp, disp, equal_nan=True)
+    assert scene.calib == calib and scene.name == "s"
+    assert find_scenes(tmp_path) == [tmp_path / "s"]
+
+
+def test_load_scene_missing_folder(tmp_path):
+    with pytest.raises(UserError, match="not found"):
+        load_scene(tmp_path / "nope")
+
+
+def test_bundled_samples_load(repo_root):
+    dirs = find_scenes(repo_root / "assets" / "samples")
+    assert len(dirs) >= 4
+    for d in dirs:
+        scene = load_scene(d)
+        assert scene.calib is not None and scene.disp.shape == scene.left.shape[:2]
+        assert (d / "LICENSE.md").is_file() and (d / "SOURCE.md").is_file()
+
+
+def _gray(img):
+    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
+
+
+def test_gt_photometric_warp(scene_dir):
+    """The right view warped by the GT (x − d) reproduces the left better than wrongly encoded GT does.
+
+    Catches sign, scale and row-flip errors in our reading of the scenes. The right image's global
+    mean/std are matched to the left's first (ETH3D's cameras differ in gain).
+    """
+    scene = load_scene(scene_dir)
+    left, right, d = _gray(scene.left), _gray(scene.right), scene.disp
+    right = (right - right.mean()) / right.std() * left.std() + left.mean()
+    h, w = d.shape
+    xs = np.tile(np.arange(w, dtype=np.float32), (h, 1))
+    ys = np.tile(np.arange(h, dtype=np.float32)[:, None], (1, w))
+    variants = {"gt": d, "x0.9": d * 0.9, "x1.1": d * 1.1, "+2px": d + 2, "flipud": np.flipud(d),
+                "negated": -d, "zero": d * 0}
+    mae = {}
+    for name, v in variants.items():  # each over its own valid, in-bounds pixels (KITTI's GT is sparse)
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(v) & (xs - v >= 0) & (xs - v <= w - 1)
+        assert ok.sum() > 1000, f"{name}: only {ok.sum()} valid pixels"
+        warped = cv2.remap(right, xs - np.nan_to_num(v), ys, cv2.INTER_LINEAR)
+        mae[name] = float(np.abs(warped - left)[ok].mean())
+    assert min(mae, key=mae.get) == "gt", mae

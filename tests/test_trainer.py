@@ -1,0 +1,393 @@
+"""The trainer (ivf.training): config, exact resume, signals, NaN guard, atomic state, sample order, CLI.
+
+Most tests train a tiny stand-in model (ToyStereo, with dropout and BatchNorm so RNG and freeze_bn matter) on a
+tiny in-test data set with the training sample format; one slow test trains the real small IVF model.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+from torch.nn import functional as F
+from torch.utils.data import Dataset
+
+from ivf.errors import UserError
+from ivf.prediction import Prediction
+from ivf.training import Components, NonFiniteLossError, TrainConfig, train
+from ivf.training import state as state_mod
+from ivf.training.distributed import SampleStream, SeededSamples, collate_samples
+from ivf.training.state import atomic_save, load_training_state, read_state_file, save_training_state
+from ivf.training.trainer import freeze_batchnorm2d, make_scheduler
+
+
+# ----- stand-ins following the model / loss / data / checkpoint interfaces -----
+@dataclass(frozen=True)
+class ToyConfig:
+    width: int = 4
+
+
+class ToyStereo(nn.Module):
+    """A few convs giving disp_init and an `iters`-long disp_cat_seq; dropout draws from the torch RNG."""
+
+    name = "toy"
+
+    def __init__(self, config: ToyConfig = ToyConfig()):
+        super().__init__()
+        self.config = config
+        w = config.width
+        self.stem = nn.Conv2d(9, w, 3, padding=1)
+        self.bn = nn.BatchNorm2d(w)
+        self.drop = nn.Dropout2d(0.25)
+        self.init_head = nn.Conv2d(w, 1, 3, padding=1)
+        self.update = nn.Conv2d(w + 1, 1, 3, padding=1)
+
+    def forward(self, left, right, *, iters, trace=False, left_degraded=None):
+        degraded = left if left_degraded is None else left_degraded
+        feat = self.drop(F.relu(self.bn(self.stem(torch.cat([left, right, degraded], 1) / 255.0))))  # B,w,H,W
+        disp = 4.0 + self.init_head(feat)  # B,1,H,W
+        disp_init, seq = disp, []
+        for _ in range(iters):
+            disp = disp + self.update(torch.cat([feat, disp / 4.0], 1))
+            seq.append(disp)
+        return Prediction(disparity=disp, disp_init=disp_init, disp_cat_seq=seq)
+
+
+def toy_loss(model_name, pred, gt, valid, max_disp=192, gamma=0.9):
+    """IGEV-like: smooth-L1 on disp_init + gamma-weighted L1 on the sequence; metrics as floats (the contract)."""
+    mask = valid & (gt < max_disp)
+    loss = F.smooth_l1_loss(pred.disp_init[mask], gt[mask])
+    n = len(pred.disp_cat_seq)
+    for i, d in enumerate(pred.disp_cat_seq):
+        loss = loss + gamma ** (n - 1 - i) * (d - gt).abs()[mask].mean()
+    epe = (pred.disparity.detach() - gt).abs()[mask].mean()
+    return loss, {"epe": float(epe)}
+
+
+class ToyPairs(Dataset):
+    """Samples in the training format; the shift and noise come from the global numpy / torch RNGs (augmentation)."""
+
+    def __init__(self, n: int = 10, size: tuple[int, int] = (32, 32)):
+        self.n, self.size = n, size
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, index):
+        h, w = self.size
+        left = torch.rand(3, h, w, generator=torch.Generator().manual_seed(index)) * 255
+        shift = int(np.random.randint(1, 5))
+        right = torch.roll(left, -shift, dims=2) + torch.randn(3, h, w)
+        disp = torch.full((1, h, w), float(shift))
+        disp[..., :shift] = float("nan")
+        return {"left": left, "right": right, "left_degraded": left.mean(0, keepdim=True).expand(3, h, w),
+                "disp": disp, "valid": torch.isfinite(disp), "name": f"toy{index}"}
+
+
+def toy_save(path, model, meta):
+    atomic_save({"arch": model.name, "config": asdict(model.config), "state_dict": model.state_dict(),
+                 "meta": meta}, path)
+
+
+def toy_components(loss_fn=toy_loss, n=10) -> Components:
+    torch.manual_seed(0)
+    return Components(model=ToyStereo(), dataset=ToyPairs(n), loss_fn=loss_fn, save_model=toy_save)
+
+
+def toy_config(out: Path, **kw) -> TrainConfig:
+    base = dict(model="ivf", data="toy", steps=6, out=str(out), batch=2, crop=(32, 32), iters=2, lr=1e-2,
+                precision="fp32", ckpt_every=3, log_every=1, threads=1, progress=False)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def params(model: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+# ----- config -----
+@pytest.mark.parametrize("bad", [
+    dict(model="sgbm"), dict(size="tiny"), dict(steps=0), dict(crop=(30, 64)), dict(precision="fp8"),
+    dict(precision="fp16"), dict(keep_at=(20, 10)), dict(device="tpu"), dict(lr=float("nan")), dict(batch=-1),
+])
+def test_config_rejects_bad_values(tmp_path, bad):
+    with pytest.raises(UserError):
+        toy_config(tmp_path, **bad)
+
+
+def test_config_roundtrip_and_precision(tmp_path):
+    cfg = toy_config(tmp_path, keep_at=(2, 4), precision="auto")
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    assert cfg.resolved_precision == "bf16"
+    assert replace(cfg, device="cuda").resolved_precision == "fp16"
+    locked, recipe = replace(cfg, seed=1, batch=8, workers=3).differences(cfg)
+    assert locked == ["seed: 666 -> 1"] and recipe == ["batch: 2 -> 8"]
+
+
+# ----- sample order -----
+def test_sample_stream_shards_cover_the_single_process_stream():
+    def take(sampler, k):
+        it = iter(sampler)
+        return [next(it) for _ in range(k)]
+
+    single = take(SampleStream(7, seed=3, start=0, batch=4), 12)  # 3 steps of batch 4
+    rank0 = take(SampleStream(7, seed=3, start=0, batch=2, rank=0, world_size=2), 6)
+    rank1 = take(SampleStream(7, seed=3, start=0, batch=2, rank=1, world_size=2), 6)
+    for step in range(3):  # each step of the 2-process world consumes the same 4 stream positions
+        world = rank0[2 * step:2 * step + 2] + rank1[2 * step:2 * step + 2]
+        assert sorted(world) == sorted(single[4 * step:4 * step + 4])
+    assert sorted(i for i, _, _ in single[:7]) == list(range(7))  # one epoch is a permutation
+    assert [e for _, _, e in single] == [0] * 7 + [1] * 5
+    assert take(SampleStream(7, seed=3, start=4, batch=4), 8) == single[4:]  # resuming = starting later
+    assert take(SampleStream(7, seed=4, start=0, batch=4), 12) != single
+
+
+def test_seeded_samples_repeat_and_leave_the_main_rng_alone():
+    data = SeededSamples(ToyPairs(3))
+    torch.manual_seed(5)
+    before = torch.get_rng_state()
+    a, b, c = data[(1, 123, 0)], data[(1, 123, 0)], data[(1, 124, 0)]
+    assert torch.equal(torch.get_rng_state(), before)
+    assert torch.equal(a["right"], b["right"]) and not torch.equal(a["right"], c["right"])
+    batch = collate_samples([a, c])
+    assert set(batch) == {"left", "right", "left_degraded", "disp", "valid"}  # extra keys dropped
+    assert batch["left"].shape == (2, 3, 32, 32) and batch["valid"].dtype == torch.bool
+    with pytest.raises(UserError, match="disp"):
+        collate_samples([{"left": a["left"], "right": a["right"], "valid": a["valid"]}])
+
+
+def test_seeded_samples_pass_the_epoch_to_the_datasets():
+    class EpochPairs(ToyPairs):
+        epoch = 0
+
+        def set_epoch(self, epoch):
+            self.epoch = epoch
+
+        def __getitem__(self, index):
+            return {**super().__getitem__(index), "epoch": self.epoch}
+
+    parts = [EpochPairs(2), EpochPairs(3)]
+    data = SeededSamples(torch.utils.data.ConcatDataset(parts))
+    assert data[(4, 1, 3)]["epoch"] == 3 and parts[0].epoch == 3
+
+
+def test_freeze_batchnorm2d_only():
+    net = nn.Sequential(nn.BatchNorm2d(2), nn.BatchNorm3d(2), nn.Conv2d(2, 2, 1)).train()
+    freeze_batchnorm2d(net)
+    assert [m.training for m in net] == [False, True, True]
+
+
+# ----- training runs -----
+def test_resume_reproduces_the_uninterrupted_run(tmp_path):
+    straight = toy_components()
+    result = train(toy_config(tmp_path / "a"), straight)
+    assert result.step == 6 and not result.interrupted
+
+    first = toy_components()
+    stopped = train(toy_config(tmp_path / "b"), first, stop_at=3)
+    assert stopped.interrupted and stopped.step == 3
+    assert read_state_file(tmp_path / "b" / "state.pt")["step"] == 3
+    resumed = toy_components()  # a fresh process would rebuild everything
+    result_b = train(toy_config(tmp_path / "b", resume=True), resumed)
+    assert result_b.step == 6 and not result_b.interrupted
+
+    pa, pb = params(straight.model), params(resumed.model)
+    assert pa.keys() == pb.keys()
+    for k in pa:
+        assert torch.equal(pa[k], pb[k]), k
+    assert not torch.equal(pa["stem.weight"], params(toy_components().model)["stem.weight"])  # it trained
+    sa = read_state_file(tmp_path / "a" / "state.pt")
+    sb = read_state_file(tmp_path / "b" / "state.pt")
+    assert sa["step"] == sb["step"] == 6 and sa["samples_seen"] == sb["samples_seen"] == 12
+    assert sa["scheduler"]["last_epoch"] == sb["scheduler"]["last_epoch"] == 6
+    for ka, kb in zip(sa["optimizer"]["state"].values(), sb["optimizer"]["state"].values()):
+        assert torch.equal(ka["exp_avg_sq"], kb["exp_avg_sq"])
+    log_a = (tmp_path / "a" / "train_log.csv").read_text().splitlines()
+    log_b = (tmp_path / "b" / "train_log.csv").read_text().splitlines()
+    assert [r.split(",")[:4] for r in log_a] == [r.split(",")[:4] for r in log_b]  # step, loss, epe, lr
+    assert len(log_a) == 7
+    assert (tmp_path / "b" / "state_prev.pt").exists()
+
+
+def test_resume_drops_log_rows_after_the_checkpoint_and_continues(tmp_path):
+    out = tmp_path / "run"
+    train(toy_config(out, ckpt_every=2), toy_components(), stop_at=3)  # saved at 2 and (stop) 3
+    # as if the run had been killed after logging step 3 but before its checkpoint: only the step-2 state
+    os.replace(out / "state_prev.pt", out / "state.pt")
+    assert read_state_file(out / "state.pt")["step"] == 2
+    train(toy_config(out, resume=True, steps=4), toy_components())
+    steps = [int(r.split(",")[0]) for r in (out / "train_log.csv").read_text().splitlines()[1:]]
+    assert steps == [1, 2, 3, 4]
+
+
+def test_workers_do_not_change_what_is_learned(tmp_path):
+    a, b = toy_components(), toy_components()
+    train(toy_config(tmp_path / "w0", steps=3), a)
+    train(toy_config(tmp_path / "w2", steps=3, workers=2), b)
+    for k, v in params(a.model).items():
+        assert torch.equal(v, params(b.model)[k]), k
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_finishes_the_step_saves_and_exits(tmp_path, signum):
+    previous = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+
+    def interrupt(trainer, info):
+        if info["step"] == 2:
+            os.kill(os.getpid(), signum)
+
+    result = train(toy_config(tmp_path, ckpt_every=100), toy_components(), on_step=interrupt)
+    assert result.interrupted and result.step == 2
+    assert read_state_file(tmp_path / "state.pt")["step"] == 2
+    assert torch.load(tmp_path / "model.pt", weights_only=True)["meta"]["steps"] == 2
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == previous
+
+
+@pytest.mark.parametrize("what", ["loss", "gradient norm"])
+def test_nan_stops_without_writing_the_bad_state(tmp_path, what):
+    calls = {"n": 0}
+    saved_at_2 = {}
+
+    def nan_at_step_4(name, pred, gt, valid, **kw):
+        calls["n"] += 1
+        loss, metrics = toy_loss(name, pred, gt, valid, **kw)
+        if calls["n"] == 4 and what == "loss":
+            loss = loss * float("nan")
+        elif calls["n"] == 4:  # finite loss, infinite gradient: d sqrt(s)/ds at s = 0
+            loss = loss + torch.sqrt((pred.disparity * 0).sum())
+        return loss, metrics
+
+    def remember(trainer, info):
+        if info["step"] == 2:
+            saved_at_2.update(params(trainer.model))
+
+    with pytest.raises(NonFiniteLossError, match=rf"{what} became .*step 4.*--lr.*fp32") as err:
+        train(toy_config(tmp_path, ckpt_every=2), toy_components(nan_at_step_4), on_step=remember)
+    assert isinstance(err.value, UserError) and "step 2" in str(err.value)
+    state = read_state_file(tmp_path / "state.pt")
+    assert state["step"] == 2 and not (tmp_path / "state_prev.pt").exists()
+    for k, v in saved_at_2.items():
+        assert torch.equal(state["model"][k], v)
+        assert torch.isfinite(state["model"][k].float()).all()
+    model_file = torch.load(tmp_path / "model.pt", weights_only=True)
+    assert model_file["meta"]["steps"] == 2
+
+
+def test_model_checkpoint_meta_and_milestones(tmp_path):
+    train(toy_config(tmp_path, steps=4, ckpt_every=10, keep_at=(2,)), toy_components())
+    ckpt = torch.load(tmp_path / "model.pt", weights_only=True)
+    meta = ckpt["meta"]
+    for key in ("data", "steps", "batch", "crop", "iters", "wall_s", "hardware", "final_loss", "commit"):
+        assert key in meta, key
+    assert meta["steps"] == 4 and meta["batch"] == 2 and meta["crop"] == [32, 32] and meta["data"] == "toy"
+    assert math.isfinite(meta["final_loss"]) and meta["wall_s"] > 0 and meta["hardware"]
+    milestone = torch.load(tmp_path / "model_step000002.pt", weights_only=True)
+    assert milestone["meta"]["steps"] == 2
+    assert not torch.equal(milestone["state_dict"]["stem.weight"], ckpt["state_dict"]["stem.weight"])
+
+
+def test_bf16_autocast_trains(tmp_path):
+    result = train(toy_config(tmp_path, steps=2, precision="bf16"), toy_components())
+    assert result.step == 2 and math.isfinite(result.last_loss)
+
+
+def test_refuses_to_overwrite_and_checks_resume_changes(tmp_path):
+    train(toy_config(tmp_path, steps=3), toy_components())
+    with pytest.raises(UserError, match="--resume"):
+        train(toy_config(tmp_path, steps=3), toy_components())
+    with pytest.raises(UserError, match="seed"):
+        train(toy_config(tmp_path, steps=4, seed=1, resume=True), toy_components())
+    done = train(toy_config(tmp_path, steps=3, resume=True), toy_components())  # already there
+    assert done.step == 3 and not done.interrupted
+
+
+def test_resume_with_more_steps_stretches_the_schedule(tmp_path):
+    train(toy_config(tmp_path, steps=6), toy_components(), stop_at=3)
+    from ivf.training.trainer import Trainer
+    from ivf.training.distributed import DistContext
+
+    trainer = Trainer(toy_config(tmp_path, steps=20, resume=True), DistContext(), toy_components())
+    reference = make_scheduler(torch.optim.AdamW(nn.Linear(1, 1).parameters()), toy_config(tmp_path, steps=20),
+                               at_step=3)
+    assert trainer.step == 3 and trainer.scheduler.last_epoch == 3 and trainer.scheduler.total_steps == 120
+    assert trainer.scheduler.get_last_lr() == pytest.approx(reference.get_last_lr())
+
+
+# ----- atomic state files -----
+def test_a_failed_write_leaves_the_previous_state_intact(tmp_path, monkeypatch):
+    train(toy_config(tmp_path, steps=2, ckpt_every=1), toy_components())
+    good = read_state_file(tmp_path / "state.pt")
+    real_save = torch.save
+
+    def half_then_crash(obj, f, *a, **kw):
+        real_save({"partial": torch.zeros(10)}, f)  # some bytes reach the file...
+        raise OSError("disk full")  # ...then the writer dies
+
+    monkeypatch.setattr(torch, "save", half_then_crash)
+    with pytest.raises(OSError, match="disk full"):
+        save_training_state(tmp_path, {"step": 99})
+    with pytest.raises(OSError, match="disk full"):
+        atomic_save({"x": 1}, tmp_path / "model.pt")
+    monkeypatch.setattr(torch, "save", real_save)
+    assert read_state_file(tmp_path / "state.pt")["step"] == good["step"] == 2
+    assert read_state_file(tmp_path / "state_prev.pt")["step"] == 1
+    assert torch.load(tmp_path / "model.pt", weights_only=True)["meta"]["steps"] == 2
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_an_unreadable_state_falls_back_to_the_previous_one(tmp_path):
+    train(toy_config(tmp_path, steps=2, ckpt_every=1), toy_components())
+    data = (tmp_path / "state.pt").read_bytes()
+    (tmp_path / "state.pt").write_bytes(data[: len(data) // 2])
+    with pytest.warns(UserWarning, match="previous state"):
+        assert load_training_state(tmp_path)["step"] == 1
+    (tmp_path / "state.pt").unlink()
+    (tmp_path / "state_prev.pt").write_bytes(b"junk")
+    with pytest.raises(UserError, match="cannot read"), pytest.warns(UserWarning, match="missing"):
+        load_training_state(tmp_path)
+    assert state_mod.load_training_state(tmp_path / "empty") is None
+
+
+# ----- CLI -----
+def test_cli_builds_the_config_and_rejects_bad_options(tmp_path, capsys):
+    import argparse
+
+    from ivf.cli import main
+    from ivf.commands.train import add_arguments, config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--model", "igev", "--data", "synthetic", "--steps", "50", "--out", str(tmp_path),
+                              "--crop", "64", "96", "--keep-at", "10,20", "--precision", "bf16", "--resume"])
+    cfg = config_from_args(args)
+    assert cfg.crop == (64, 96) and cfg.keep_at == (10, 20) and cfg.resume and cfg.model == "igev"
+    assert main(["train", "--model", "ivf", "--data", "synthetic", "--steps", "5", "--out", str(tmp_path),
+                 "--crop", "100", "96"]) == 2
+    assert "multiples of 32" in capsys.readouterr().err
+
+
+# ----- the real small IVF model -----
+@pytest.mark.slow
+def test_real_small_ivf_trains_two_steps_on_synthetic_data(tmp_path):
+    """ivf.models.load("ivf", size="small"), ivf.losses.model_loss, build_dataset("synthetic"), save_checkpoint."""
+    pytest.importorskip("ivf.models.networks")
+    import ivf.models
+
+    cfg = toy_config(tmp_path, data="synthetic:8", steps=2, iters=2, crop=(64, 96), lr=2e-4, precision="bf16",
+                     ckpt_every=2, threads=2)
+    torch.manual_seed(cfg.seed)
+    initial = ivf.models.load("ivf", size="small")
+    result = train(cfg)
+    assert result.step == 2 and math.isfinite(result.last_loss)
+    trained = ivf.models.load("ivf", checkpoint=tmp_path / "model.pt")
+    changed = [k for k, v in initial.state_dict().items()
+               if v.is_floating_point() and not torch.equal(v, trained.state_dict()[k])]
+    assert changed
+    meta = torch.load(tmp_path / "model.pt", weights_only=True)["meta"]
+    assert meta["steps"] == 2 and meta["data"] == "synthetic:8" and meta["crop"] == [64, 96]

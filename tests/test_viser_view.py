@@ -1,0 +1,105 @@
+"""app.viser_view: controls set from Python change the scene; filtering and PLY export."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("viser")
+from app.viser_view import CameraSpec, CloudLayer, FilterSettings, ViserView, filter_cloud  # noqa: E402
+
+
+def _open3d_ok() -> bool:
+    try:
+        import open3d  # noqa: F401
+    except (ImportError, OSError):
+        return False
+    return True
+
+
+needs_open3d = pytest.mark.skipif(not _open3d_ok(), reason="open3d is not importable here")
+
+
+def layer(n: int, z0: float, seed: int) -> CloudLayer:
+    rng = np.random.default_rng(seed)
+    pts = rng.random((n, 3)).astype(np.float32)
+    pts[:, 2] = z0 + np.linspace(0, 2, n, dtype=np.float32)  # depths spread evenly over [z0, z0 + 2]
+    image = rng.integers(0, 255, (n, 3), dtype=np.uint8)
+    error = np.zeros((n, 3), np.uint8)
+    error[:, 0] = 255  # all red: easy to tell apart from the image colours
+    return CloudLayer(pts, {"image": image, "error": error})
+
+
+@pytest.fixture()
+def view(tmp_path):
+    v = ViserView(host="127.0.0.1", port=0, export_dir=tmp_path)
+    cam = CameraSpec(fx=100.0, fy=100.0, cx=31.5, cy=23.5, image=np.zeros((48, 64, 3), np.uint8))
+    v.set_scene({"ivf": layer(400, 1.0, 0), "sgbm": layer(300, 1.0, 1), "gt": layer(200, 1.0, 2)}, cam,
+                select="ivf")
+    yield v
+    v.stop()
+
+
+def test_scene_shows_model_and_gt_with_frustum(view):
+    assert list(view.source.options) == ["ivf", "sgbm"]
+    assert view.shown == {"/clouds/model": 400, "/clouds/gt": 200}
+    lo, hi = view.depth_range.value
+    assert lo == 0.0 and hi >= 3.0  # covers every point
+    assert view.point_size.value > 0
+    assert view.port > 0 and view.url.startswith("http://127.0.0.1:")
+
+
+def test_controls_change_the_scene(view):
+    view.source.value = "sgbm"
+    assert view.shown["/clouds/model"] == 300
+    view.show_gt.value = False
+    assert "/clouds/gt" not in view.shown
+    view.depth_range.value = (0.0, 2.0)  # keeps the first half of the evenly spread depths
+    assert 140 <= view.shown["/clouds/model"] <= 160
+    view.color_by.value = "error"
+    _, cols = view.visible_clouds()["/clouds/model"]
+    assert (cols[:, 0] == 255).all() and (cols[:, 1:] == 0).all()
+    view.point_size.value = 0.02
+    assert view._handles["/clouds/model"].point_size == pytest.approx(0.02)
+
+
+def test_filter_depth_clip_is_exact():
+    pts = np.array([[0, 0, 0.5], [0, 0, 1.5], [0, 0, 2.5], [0, 0, np.nan]], np.float32)
+    cols = np.arange(12, dtype=np.uint8).reshape(4, 3)
+    p, c = filter_cloud(pts, cols, FilterSettings(depth_min=1.0, depth_max=3.0))
+    np.testing.assert_array_equal(p[:, 2], [1.5, 2.5])
+    np.testing.assert_array_equal(c, cols[1:3])
+
+
+def test_filter_settings_are_validated():
+    with pytest.raises(ValueError, match="depth_max"):
+        FilterSettings(depth_min=2.0, depth_max=1.0)
+    with pytest.raises(ValueError, match="voxel"):
+        FilterSettings(voxel_size=-1.0)
+
+
+@needs_open3d
+def test_voxel_and_outlier_controls_reduce_the_cloud(view):
+    view.voxel_size.value = 0.5
+    n_voxel = view.shown["/clouds/model"]
+    assert 0 < n_voxel < 400
+    pts = np.concatenate([np.random.default_rng(0).normal(0, 0.01, (200, 3)), [[50.0, 50.0, 50.0]]]).astype(np.float32)
+    p, _ = filter_cloud(pts, np.zeros((201, 3), np.uint8), FilterSettings(remove_outliers=True, nb_neighbors=10))
+    assert len(p) < 201 and np.abs(p).max() < 1.0  # the far point is gone
+
+
+@needs_open3d
+def test_export_button_writes_the_shown_cloud(view, tmp_path):
+    from ivf.geometry import read_ply
+
+    view.depth_range.value = (0.0, 2.0)
+    view.export_button.value = view.export_button.value  # fires on_click like a browser click
+    assert view.last_export is not None and view.last_export.parent == tmp_path
+    pts, cols = read_ply(view.last_export)
+    assert len(pts) == view.shown["/clouds/model"] and cols is not None
+
+
+def test_layers_are_validated():
+    with pytest.raises(ValueError, match="N,3"):
+        CloudLayer(np.zeros((5, 2), np.float32), {"image": np.zeros((5, 2), np.uint8)})
+    with pytest.raises(ValueError, match="colors"):
+        CloudLayer(np.zeros((5, 3), np.float32), {"image": np.zeros((4, 3), np.uint8)})
