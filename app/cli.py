@@ -86,7 +86,7 @@ def start_app(args: argparse.Namespace, *, block: bool = False, session_kwargs: 
     """Start the viewer hub, viser and the page as `args` say; returns an AppHandle (block=True serves until
     Ctrl-C and then closes everything)."""
     from app import samples as sample_mod
-    from app.server import PageConfig, build_demo, launch
+    from app.server import DEFAULT_MODELS, DEFAULT_PHASE2, PageConfig, build_demo, launch
     from app.session import Session
     from ivf.errors import UserError
 
@@ -122,6 +122,7 @@ def start_app(args: argparse.Namespace, *, block: bool = False, session_kwargs: 
                       checkpoints=_parse_checkpoints(args.checkpoint), viewer_url=viewer_url,
                       max_pixels=args.max_pixels, max_upload_bytes=args.max_upload_mb * 2**20,
                       **(session_kwargs or {}))
+    session.preload(DEFAULT_MODELS, phase2_start=DEFAULT_PHASE2)  # build in the background: the first Run is quicker
     viser_view = None
     if not args.no_viser:
         from app.viser_view import ViserView
@@ -164,8 +165,15 @@ def start_app(args: argparse.Namespace, *, block: bool = False, session_kwargs: 
     return handle
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def run(args: argparse.Namespace) -> int:
-    """Serve the app until Ctrl-C; returns 0."""
+    """Serve the app until Ctrl-C (or SIGTERM); returns 0."""
+    import signal
+
+    signal.signal(signal.SIGTERM, _interrupt)  # closes the servers like Ctrl-C does
     start_app(args, block=True)
     return 0
 

@@ -21,6 +21,7 @@ log = logging.getLogger("ivf.app")
 MODEL_LABELS = {"sgbm": "SGBM (OpenCV)", "ivf": "IVF-AStereo", "igev": "IGEV-Stereo", "mc": "MC-Stereo",
                 "mc+a": "MC-Stereo+A"}
 SOURCE_SAMPLE, SOURCE_UPLOAD = "bundled pair", "my upload"
+DEFAULT_MODELS, DEFAULT_PHASE2, DEFAULT_ITERS = ("sgbm", "ivf"), 7, 16
 HELP = """**How to use.** Pick a bundled pair (gallery) or upload your own (left, right — the right may really be
 smaller or grey —, optional GT disparity and calibration). Set the asymmetry of the right view (downsampling
 factor k, colour, blur/noise/JPEG), tick models, press **Run**. SGBM appears first, then every network iteration
@@ -213,11 +214,11 @@ def build_demo(session: Session, samples: list[Sample], config: PageConfig | Non
                         blur = gr.Number(0, label="blur σ (px)", minimum=0)
                         noise = gr.Number(0, label="noise σ (grey levels)", minimum=0)
                         jpeg = gr.Number(0, label="JPEG quality (0 = off)", minimum=0, maximum=100, precision=0)
-                models = gr.CheckboxGroup([(MODEL_LABELS[m], m) for m in MODEL_NAMES], value=["sgbm", "ivf"],
+                models = gr.CheckboxGroup([(MODEL_LABELS[m], m) for m in MODEL_NAMES], value=list(DEFAULT_MODELS),
                                           label="models")
                 with gr.Row():
-                    iters = gr.Slider(1, 32, value=16, step=1, label="iterations")
-                    phase2 = gr.Slider(1, 33, value=7, step=1, label="IVF phase-2 start")
+                    iters = gr.Slider(1, 32, value=DEFAULT_ITERS, step=1, label="iterations")
+                    phase2 = gr.Slider(1, 33, value=DEFAULT_PHASE2, step=1, label="IVF phase-2 start")
                 with gr.Row():
                     probe_text = gr.Textbox("", label="probe pixel x, y (or click the left image)", scale=2)
                     cases = gr.Checkbox(True, label="cost cases (ideal / asym / degraded)", scale=1)
@@ -240,14 +241,9 @@ def build_demo(session: Session, samples: list[Sample], config: PageConfig | Non
                     probe_plot = gr.LinePlot(x="disparity", y="probability", color="series",
                                              label="cost distribution at the probe (softmax over disparity)",
                                              height=260)
-                files = gr.File(label="downloads: disparity PFM / 16-bit PNG, point cloud PLY, run .rrd",
-                                file_count="multiple", interactive=False)
-        with gr.Accordion("severity sweep", open=False):
-            sweep_factors = gr.Textbox("1:8:1", label="factors (list 1,2,4 or range start:stop:step)")
-            sweep_status = gr.Markdown()
-            sweep_plot = gr.LinePlot(x="factor", y="epe", color="model", label="EPE against k", height=280)
-            sweep_table = gr.Dataframe(interactive=False, label="sweep rows")
-            sweep_file = gr.File(label="sweep .rrd", interactive=False)
+                with gr.Accordion("downloads: disparity PFM / 16-bit PNG, point cloud PLY, the run's .rrd",
+                                  open=False):
+                    files = gr.File(label="files of the last run", file_count="multiple", interactive=False)
         with gr.Tab("Rerun (iterations, cost probe, 3D)"):
             if config.rerun_url:
                 gr.HTML(f'<iframe src="{html.escape(config.rerun_url)}" style="width:100%;height:760px;border:0" '
@@ -264,6 +260,12 @@ def build_demo(session: Session, samples: list[Sample], config: PageConfig | Non
             else:
                 gr.Markdown("viser is off (--no-viser)")
 
+        with gr.Accordion("severity sweep (EPE against k; press 'Sweep k')", open=False) as sweep_box:
+            sweep_factors = gr.Textbox("1:8:1", label="factors (list 1,2,4 or range start:stop:step)")
+            sweep_status = gr.Markdown()
+            sweep_plot = gr.LinePlot(x="factor", y="epe", color="model", label="EPE against k", height=280)
+            sweep_table = gr.Dataframe(interactive=False, label="sweep rows")
+            sweep_file = gr.File(label="sweep .rrd", interactive=False)
         pair_inputs = [source, sample_name, left_f, right_f, gt_f, calib_f]
         knob_inputs = [factor, color, blur, noise, jpeg, models, iters, phase2]
         gallery_samples.select(pick_sample, None, [source, sample_name], api_name=False)
@@ -278,6 +280,7 @@ def build_demo(session: Session, samples: list[Sample], config: PageConfig | Non
                         concurrency_limit=4)
         probe_text.submit(probe_submit, [run_id, probe_text], [probe_text, probe_md, probe_plot], api_name="probe",
                           concurrency_limit=4)
+        sweep_btn.click(lambda: gr.Accordion(open=True), None, sweep_box, api_name=False, queue=False)
         sweep_btn.click(sweep, pair_inputs + knob_inputs + [sweep_factors],
                         [sweep_status, sweep_plot, sweep_table, sweep_file], api_name="sweep",
                         concurrency_limit=1, concurrency_id="heavy")

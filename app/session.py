@@ -200,7 +200,8 @@ class Session:
         self._models: dict[tuple, Any] = {}
         self._labels: dict[tuple, str] = {}
         self._heavy = threading.Lock()
-        self._model_lock = threading.RLock()  # preload thread and runs build models one at a time
+        self._model_lock = threading.Lock()
+        self._key_locks: dict[tuple, threading.Lock] = {}
         self._runs: OrderedDict[str, RunState] = OrderedDict()
         self.forward_calls = 0  # counts real model runs (tests check the cache with it)
 
@@ -234,7 +235,9 @@ class Session:
         ckpt = self.checkpoint_for(name)
         overrides = {"phase2_start": int(phase2_start)} if (name == "ivf" and phase2_start) else {}
         key = (name, str(ckpt), tuple(sorted(overrides.items())))
-        with self._model_lock:
+        with self._model_lock:  # one lock per model: SGBM need not wait while a network is being built
+            lock = self._key_locks.setdefault(key, threading.Lock())
+        with lock:
             return self._build(name, ckpt, key, overrides)
 
     def _build(self, name: str, ckpt, key: tuple, overrides: dict) -> tuple[Any, str]:

@@ -3,10 +3,12 @@
     .venv/bin/python benchmarks/forward_all.py                       # everything (long on a CPU)
     .venv/bin/python benchmarks/forward_all.py --models sgbm,igev --sizes small --resolutions 256x320 --iters 16
 
-Each (model, size, resolution, iterations) runs in a fresh subprocess, so its peak memory is its own:
-peak RSS = `ru_maxrss` at the end (whole process: torch import + model + forward); Δ = peak RSS minus the
-RSS high-water mark just before the first forward (the forward's working memory). On CUDA the peak is
-`torch.cuda.max_memory_allocated`. Time = median of `--runs` timed forwards after `--warmup` untimed ones.
+Each (model, size, resolution, iterations) runs in a fresh subprocess. Memory (Linux): after the model and
+inputs are built the kernel's peak-RSS mark is reset (/proc/self/clear_refs = 5); peak RSS = VmHWM after the
+forwards (whole process: torch, model, forward); Δ = peak RSS minus VmRSS just before the first forward (the
+forward's working memory). Where the reset is not allowed, `ru_maxrss` is used (then it includes the model
+build). On CUDA the memory column is `torch.cuda.max_memory_allocated`.
+Time = median of `--runs` timed forwards after `--warmup` untimed ones.
 Ratios are to `igev` of the same size, resolution and iteration count, measured in the same run.
 SGBM has no sizes or iterations: it is measured once per resolution and shown in every group.
 """
@@ -27,6 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def worker(spec: dict) -> dict:
     """Build one model and time it (runs inside the subprocess). spec: model, size, h, w, iters, runs, ..."""
+    import gc
     import resource
     import time
 
@@ -42,7 +45,9 @@ def worker(spec: dict) -> dict:
     g = torch.Generator().manual_seed(0)
     left = (torch.rand(1, 3, spec["h"], spec["w"], generator=g) * 255).to(device)  # 1,3,H,W
     right = torch.roll(left, shifts=-8, dims=-1)  # 1,3,H,W: a plausible pair, disparity 8
-    rss_before_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    gc.collect()
+    rss_before_mib = _proc_status_mib("VmRSS")
+    reset = _reset_peak_rss()  # so that the peak below is the forwards' own, not the model build's
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     times = []
@@ -56,12 +61,29 @@ def worker(spec: dict) -> dict:
                 torch.cuda.synchronize(device)
             if i >= spec["warmup"]:
                 times.append(time.perf_counter() - start)
-    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak_mib = _proc_status_mib("VmHWM") if reset else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out = {"seconds": statistics.median(times), "runs": len(times), "peak_rss_mib": peak_mib,
-           "forward_rss_mib": peak_mib - rss_before_mib}
+           "forward_rss_mib": peak_mib - rss_before_mib, "peak_reset": reset}
     if device.type == "cuda":
         out["cuda_peak_mib"] = torch.cuda.max_memory_allocated(device) / 2**20
     return out
+
+
+def _proc_status_mib(field: str) -> float:
+    """A memory field of /proc/self/status (VmRSS = now, VmHWM = peak) in MiB."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024  # kB
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def _reset_peak_rss() -> bool:
+    """Reset the kernel's peak-RSS mark (VmHWM) of this process (Linux >= 4.0); False where not allowed."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
 
 
 def run_one(spec: dict, timeout_s: float) -> dict:

@@ -23,6 +23,7 @@ single `iteration` timeline (two sequence timelines in one recording hide each o
 """
 from __future__ import annotations
 
+import atexit
 import os
 import shutil
 import signal
@@ -483,6 +484,7 @@ def start_viewer_hub(host: str = "127.0.0.1", grpc_port: int = 9876, web_port: i
         hub.close()
         raise RuntimeError(f"the Rerun viewer did not start on {host}:{grpc_port}/{web_port}; "
                            "choose other ports with --rerun-port / --rerun-web-port")
+    atexit.register(hub.close)  # never leave the viewer process behind
     return hub
 
 

@@ -365,3 +365,27 @@ def test_samples_are_discovered_and_load(tmp_path):
     assert found[0].licence == "CC0" and found[0].has_gt and not found[0].has_calib
     loaded = handlers.load_sample_pair(found[0])
     assert loaded.gt.shape == (H, W) and loaded.licence == "CC0"
+
+
+# ------------------------------------------------------------------------------------------------ real networks
+@pytest.mark.slow
+def test_real_networks_stream_through_the_app(tmp_path):
+    """The shipped model code (random weights when no checkpoint is shipped) through the same handler."""
+    pytest.importorskip("ivf.models.networks")
+    session = Session(tmp_path / "runs")
+    pair = tiny_pair()
+    st = settings(models=("sgbm", "ivf", "igev"), iters=3, phase2_start=2, probe=(50, 30))
+    final = list(handlers.run_stream(session, pair, st))[-1]
+    path = session.run(final.run_id).rrd_path
+    ents = {ch.entity_path for ch in RrdReader(str(path)).stream().to_chunks()}
+    assert {"/models/ivf/iterations/gru2_cat/phase1/disparity", "/models/ivf/iterations/gru2_cat/phase2/disparity",
+            "/models/ivf/iterations/gru1_cor/phase2/disparity", "/models/igev/disparity",
+            "/models/ivf/probe/cor/ideal", "/models/ivf/probe/cat/degraded", "/models/igev/probe/cat/asym"} <= ents
+    steps = sorted(ix["iteration"] for v in ("phase1", "phase2")
+                   for ix, _ in entity_rows(path, f"/models/ivf/iterations/gru2_cat/{v}/disparity", "DepthImage:buffer"))
+    assert steps == [1, 2, 3]
+    probe = handlers.probe_run(session, final.run_id, 10, 60)
+    for vol in ("cor", "cat"):
+        for case in ("asym", "degraded"):
+            assert np.isfinite(probe.dd["ivf"][vol][case]) and probe.dd["ivf"][vol][case] >= 0
+    assert all(np.isfinite(r["probability"]) for r in probe.rows)

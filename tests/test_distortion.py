@@ -199,3 +199,20 @@ def test_unpadded_window_and_valid_mask_on_a_padded_grid():
     assert not valid[:, 0].any()  # cell column 1 of the grid is 3/4 padding
     assert valid[:, 1:7].all() and not valid[:, 7:].any()  # GT unknown on the right half
     assert dd.volume_valid_mask(np.full((32, 64), 300.0, np.float32), (8, 16), divisor=32).sum() == 0
+
+
+@pytest.mark.slow
+def test_real_igev_volumes_give_a_crop_over_the_image():
+    import ivf.models
+
+    torch.manual_seed(0)
+    model = ivf.models.load("igev", size="small")
+    left, right = _pair(4)  # 32×48: padded to the model's divisor, cropped back here
+    maps = dd.distortion_maps(model, left, right, factor=2.0, color="gray", gt_px=np.full((H, W), 2.0, np.float32))
+    scale = model.volume_scale
+    assert set(maps.dd) == {"cor", "cat"}
+    assert maps.dd["cor"]["asym"].shape == maps.valid.shape
+    assert abs(maps.valid.shape[0] - H / scale) <= 1 and abs(maps.valid.shape[1] - W / scale) <= 1
+    for volume in maps.dd:
+        for case in dd.CASES:
+            assert np.isfinite(maps.dd[volume][case]).all() and (maps.dd[volume][case] >= 0).all()

@@ -1,7 +1,6 @@
 """ivf.evaluation.evaluate and `ivf eval`: metrics equal ivf.metrics, DESIGN §7's JSON schema, the CLI."""
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np

@@ -83,8 +83,16 @@ def test_gt_passes_photometric_warp_check(seed):
 
 def test_geometry_is_consistent_without_photometric_differences():
     cfg = SyntheticConfig(height=96, width=128, max_disp=64.0, photometric=False)
-    errors = [warp_mae(p.left, p.right, p.disp, ~p.occlusion) for p in (generate(s, cfg) for s in range(4))]
-    assert max(errors) < 2.0  # bilinear resampling and layer edges only
+    for seed in range(4):
+        p = generate(seed, cfg)
+        visible = ~p.occlusion
+        # errors come only from bilinear resampling and 1-px layer edges
+        assert warp_mae(p.left, p.right, p.disp, visible) < 3.0
+        h, w = p.disp.shape
+        map_x = (np.arange(w, dtype=np.float32)[None, :] - p.disp).astype(np.float32)
+        map_y = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, axis=1)
+        err = np.abs(cv2.remap(p.right.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR) - p.left).mean(axis=2)
+        assert np.median(err[visible]) < 1.0
     # occluded in-frame pixels do not match: their error is far larger
     p = generate(7, cfg)
     inside = (np.arange(cfg.width)[None, :] - p.disp) >= 0

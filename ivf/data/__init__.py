@@ -24,7 +24,7 @@ _EXPORTS = {
     "MiddleburyDataset": "ivf.data.datasets",
     "ETH3DDataset": "ivf.data.datasets",
     "SceneDataset": "ivf.data.datasets",
-    "CorpusDataset": "ivf.data.corpus",
+    "CorpusDataset": "ivf.data.datasets",
     "write_corpus": "ivf.data.corpus",
 }
 

@@ -27,7 +27,6 @@ import zipfile
 
 import numpy as np
 
-from ivf.data.datasets import StereoDataset
 from ivf.data.synthetic import GENERATOR_VERSION, SyntheticConfig, generate
 from ivf.errors import UserError
 
@@ -71,7 +70,8 @@ def write_corpus(out: str | Path, count: int, config: SyntheticConfig = Syntheti
             results = map(_make_shard, todo)
             _report_loop(results, len(todo), n_shards, progress, started)
         else:
-            ctx = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+            # spawn, not fork: a forked child can inherit locks held by the parent's threads (torch, OpenCV)
+            ctx = multiprocessing.get_context("spawn")
             with ctx.Pool(processes=min(workers, len(todo)), initializer=_init_worker) as pool:
                 _report_loop(pool.imap_unordered(_make_shard, todo), len(todo), n_shards, progress, started)
         done = len(todo)
@@ -135,7 +135,7 @@ def _check_compatible(root: Path, manifest: dict) -> None:
         if any(root.glob("shard_*.npz")):
             raise UserError(f"{root} has shards but no {MANIFEST}: use an empty folder")
         return
-    old = _read_manifest(root)
+    old = read_manifest(root)
     keys = ("generator_version", "config", "first_seed", "count", "shard_size")
     new = json.loads(json.dumps(manifest))  # tuples → lists, as stored
     diff = [k for k in keys if old.get(k) != new[k]]
@@ -160,7 +160,7 @@ def _write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
-def _read_manifest(root: Path) -> dict:
+def read_manifest(root: Path) -> dict:
     path = root / MANIFEST
     if not path.is_file():
         raise UserError(f"{root} is not a synthetic corpus (no {MANIFEST}); make one with "
@@ -204,62 +204,14 @@ def open_npz_memmap(path: str | Path) -> dict[str, np.memmap]:
 # --------------------------------------------------------------------------------------------- dataset
 
 
-class CorpusDataset(StereoDataset):
-    """The on-disk corpus as a dataset: item i is the pair with seed first_seed + i (dense GT).
+def __getattr__(name: str):
+    # CorpusDataset lives with the other torch datasets; importing it lazily keeps this module (and the
+    # generator worker processes) free of torch.
+    if name == "CorpusDataset":
+        from ivf.data.datasets import CorpusDataset
 
-    Only shards that are complete on disk are used, so a corpus still being generated can be read.
-    The memory maps are opened lazily in each DataLoader worker.
-    """
-
-    sparse = False
-
-    def __init__(self, root: str | Path, augment=None, seed: int = 0, max_disp: float = 192.0):
-        super().__init__(augment, seed, max_disp)
-        self.root = Path(root).expanduser()
-        if not self.root.is_dir():
-            raise UserError(f"corpus folder not found: {self.root}")
-        self.manifest = _read_manifest(self.root)
-        if self.manifest.get("generator_version") != GENERATOR_VERSION:
-            print(f"warning: corpus {self.root} was made by generator version "
-                  f"{self.manifest.get('generator_version')}, this code is version {GENERATOR_VERSION}",
-                  file=sys.stderr)
-        self.shards = [s for s in self.manifest["shards"] if (self.root / s["file"]).is_file()]
-        if not self.shards:
-            raise UserError(f"corpus {self.root} has no finished shards yet")
-        self._starts = np.cumsum([0] + [s["count"] for s in self.shards])
-        self._maps: dict[int, dict] = {}
-
-    @property
-    def config(self) -> SyntheticConfig:
-        """The SyntheticConfig the corpus was generated with."""
-        return config_from_dict(self.manifest["config"])
-
-    def __len__(self) -> int:
-        return int(self._starts[-1])
-
-    def __getstate__(self):
-        state = self.__dict__.copy()
-        state["_maps"] = {}  # memory maps are reopened in the worker
-        return state
-
-    def _arrays(self, shard: int) -> dict:
-        if shard not in self._maps:
-            self._maps[shard] = open_npz_memmap(self.root / self.shards[shard]["file"])
-        return self._maps[shard]
-
-    def pair_arrays(self, index: int) -> dict:
-        """left, right (H×W×3 uint8), disp (H×W float32), occlusion (H×W bool), seed of item `index`."""
-        shard = int(np.searchsorted(self._starts, index, side="right") - 1)
-        row = int(index - self._starts[shard])
-        a = self._arrays(shard)
-        return {"left": np.array(a["left"][row]), "right": np.array(a["right"][row]),
-                "disp": np.array(a["disp"][row], np.float32), "occlusion": np.array(a["occlusion"][row]),
-                "seed": int(a["seeds"][row])}
-
-    def load(self, index: int) -> dict:
-        p = self.pair_arrays(index)
-        return {"left": p["left"], "right": p["right"], "disp": p["disp"], "valid": None,
-                "name": f"corpus/{p['seed']}"}
+        return CorpusDataset
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # ------------------------------------------------------------------------------------------------- CLI

@@ -19,6 +19,7 @@ Layouts read (roots may be the dataset folder or its parent where noted):
   ETH3D       <root>/two_view_training/<scene>/im0.png, im1.png + two_view_training_gt/<scene>/disp0GT.pfm,
               mask0nocc.png
   scenes      <root>/<scene>/left.png, right.png, disp.npy, calib.json (ivf.io.load_scene), or one scene folder
+  corpus      a folder written by ivf.data.corpus (CorpusDataset); synthetic: generated on the fly
 """
 from __future__ import annotations
 
@@ -26,12 +27,14 @@ from dataclasses import dataclass
 import os
 from pathlib import Path
 import re
+import warnings
 
 import numpy as np
 import torch
 from torch.utils.data import ConcatDataset, Dataset
 
 from ivf import io
+from ivf.data import corpus
 from ivf.data.augment import Augmentor
 from ivf.data.synthetic import SyntheticConfig, generate
 from ivf.errors import UserError
@@ -91,11 +94,25 @@ class StereoDataset(Dataset):
         return sample
 
     def __getitem__(self, index: int) -> dict:
+        _one_opencv_thread_in_workers()
         sample = self.raw(index)
         if self.augment is not None:
             rng = np.random.default_rng([self.seed, self.epoch, int(index)])
             sample = self.augment(sample, rng)
         return to_tensor_sample(sample)
+
+
+_CV2_CONFIGURED_PID = None
+
+
+def _one_opencv_thread_in_workers() -> None:
+    """In a DataLoader worker, let OpenCV use one thread: the workers already use the cores in parallel."""
+    global _CV2_CONFIGURED_PID
+    if _CV2_CONFIGURED_PID != os.getpid() and torch.utils.data.get_worker_info() is not None:
+        import cv2
+
+        cv2.setNumThreads(1)
+        _CV2_CONFIGURED_PID = os.getpid()
 
 
 # ---------------------------------------------------------------------------------------- file pairs
@@ -373,6 +390,68 @@ class SyntheticDataset(StereoDataset):
                 "name": f"synthetic/{seed}"}
 
 
+# -------------------------------------------------------------------------------------- on-disk corpus
+
+
+class CorpusDataset(StereoDataset):
+    """The on-disk corpus as a dataset: item i is the pair with seed first_seed + i (dense GT).
+
+    Only shards that are complete on disk are used, so a corpus still being generated can be read.
+    The memory maps are opened lazily in each DataLoader worker.
+    """
+
+    sparse = False
+
+    def __init__(self, root: str | Path, augment: Augmentor | None = None, seed: int = 0,
+                 max_disp: float = MAX_DISP):
+        super().__init__(augment, seed, max_disp)
+        self.root = Path(root).expanduser()
+        if not self.root.is_dir():
+            raise UserError(f"corpus folder not found: {self.root}")
+        self.manifest = corpus.read_manifest(self.root)
+        if self.manifest.get("generator_version") != corpus.GENERATOR_VERSION:
+            warnings.warn(f"corpus {self.root} was made by generator version "
+                          f"{self.manifest.get('generator_version')}; this code is version "
+                          f"{corpus.GENERATOR_VERSION} (the pairs are still valid, just not reproducible)")
+        self.shards = [s for s in self.manifest["shards"] if (self.root / s["file"]).is_file()]
+        if not self.shards:
+            raise UserError(f"corpus {self.root} has no finished shards yet")
+        self._starts = np.cumsum([0] + [s["count"] for s in self.shards])
+        self._maps: dict[int, dict] = {}
+
+    @property
+    def config(self) -> SyntheticConfig:
+        """The SyntheticConfig the corpus was generated with."""
+        return corpus.config_from_dict(self.manifest["config"])
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_maps"] = {}  # memory maps are reopened in the worker
+        return state
+
+    def _arrays(self, shard: int) -> dict:
+        if shard not in self._maps:
+            self._maps[shard] = corpus.open_npz_memmap(self.root / self.shards[shard]["file"])
+        return self._maps[shard]
+
+    def pair_arrays(self, index: int) -> dict:
+        """left, right (H×W×3 uint8), disp (H×W float32), occlusion (H×W bool), seed of item `index`."""
+        shard = int(np.searchsorted(self._starts, index, side="right") - 1)
+        row = int(index - self._starts[shard])
+        a = self._arrays(shard)
+        return {"left": np.array(a["left"][row]), "right": np.array(a["right"][row]),
+                "disp": np.array(a["disp"][row], np.float32), "occlusion": np.array(a["occlusion"][row]),
+                "seed": int(a["seeds"][row])}
+
+    def load(self, index: int) -> dict:
+        p = self.pair_arrays(index)
+        return {"left": p["left"], "right": p["right"], "disp": p["disp"], "valid": None,
+                "name": f"corpus/{p['seed']}"}
+
+
 # ---------------------------------------------------------------------------------------- spec parser
 
 DATASET_NAMES = ("synthetic", "corpus", "sceneflow", "kitti2012", "kitti2015", "middlebury", "middleburyF",
@@ -432,8 +511,6 @@ def _one_dataset(name: str, arg: str, augment, seed, synthetic_config, synthetic
     root = Path(arg).expanduser()
     _refuse_evaluation_set(root)
     if name == "corpus":
-        from ivf.data.corpus import CorpusDataset  # corpus builds on this module
-
         return CorpusDataset(root, augment=augment, seed=seed, max_disp=max_disp)
     if name == "sceneflow":
         return SceneFlowDataset(root, augment=augment, seed=seed, max_disp=max_disp)

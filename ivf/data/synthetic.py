@@ -49,12 +49,12 @@ class SyntheticConfig:
     width: int = 256
     max_disp: float = 192.0
     min_disp: float = 0.5
-    num_objects: tuple[int, int] = (4, 12)
+    num_objects: tuple[int, int] = (6, 18)
     thin_prob: float = 0.15
     curved_prob: float = 0.3
     max_slope: float = 0.25
     scene_range_min: float = 1.0 / 16.0
-    object_size: tuple[float, float] = (0.08, 0.7)
+    object_size: tuple[float, float] = (0.1, 0.8)
     natural_texture_prob: float = 0.55
     photometric: bool = True
     max_gain: float = 0.04  # per-view gain in 1 ± max_gain (plus ± max_gain/3 per channel)
@@ -222,10 +222,11 @@ def _draw_left(layer: Layer, index: int, img: np.ndarray, zbuf: np.ndarray, ids:
     xs = np.arange(c0, c1, dtype=np.float32)[None, :]
     d = layer.surface.at(xs, ys)  # rows, cols
     sl = (slice(r0 - layer.y0, r1 - layer.y0), slice(c0 - layer.x0, c1 - layer.x0))
-    win = layer.mask[sl] & (d > zbuf[r0:r1, c0:c1])
-    zbuf[r0:r1, c0:c1][win] = d[win]
-    img[r0:r1, c0:c1][win] = layer.texture[sl][win]
-    ids[r0:r1, c0:c1][win] = index
+    z = zbuf[r0:r1, c0:c1]  # views: copyto writes through
+    win = layer.mask[sl] & (d > z)
+    np.copyto(z, d, where=win)
+    np.copyto(img[r0:r1, c0:c1], layer.texture[sl], where=win[..., None])
+    np.copyto(ids[r0:r1, c0:c1], np.int32(index), where=win)
 
 
 def _right_span(layer: Layer, width: int) -> tuple[int, int] | None:
@@ -244,18 +245,18 @@ def _right_span(layer: Layer, width: int) -> tuple[int, int] | None:
 
 
 def _sample_layer(layer: Layer, xr: np.ndarray, ys: np.ndarray):
-    """Inverse-warp right-view positions into the layer: (covered bool, disparity, u, v box coords)."""
-    xl = layer.surface.left_x(xr, ys)  # rows, cols (broadcast)
+    """Inverse-warp right-view positions (1-D arrays xr, ys) into the layer → (covered bool, disparity).
+
+    Mask lookup is nearest (pixel x covers [x − 0.5, x + 0.5)), the same rule as `_draw_right`'s.
+    """
+    xl = layer.surface.left_x(xr, ys)
     d = layer.surface.at(xl, ys)
-    u = xl - np.float32(layer.x0)
-    v = np.broadcast_to(ys - np.float32(layer.y0), u.shape)
     hb, wb = layer.mask.shape
-    iu = np.floor(u + 0.5).astype(np.int32)
-    iv = np.floor(v + 0.5).astype(np.int32)
+    iu = np.floor(xl - np.float32(layer.x0) + 0.5).astype(np.int32)
+    iv = np.floor(ys - np.float32(layer.y0) + 0.5).astype(np.int32)
     inside = (iu >= 0) & (iu < wb) & (iv >= 0) & (iv < hb)
-    covered = np.zeros(u.shape, bool)
-    covered[inside] = layer.mask[iv[inside], iu[inside]]
-    return covered, d, u, v
+    covered = layer.mask[np.clip(iv, 0, hb - 1), np.clip(iu, 0, wb - 1)] & inside
+    return covered, d
 
 
 def _draw_right(layer: Layer, img: np.ndarray, zbuf: np.ndarray) -> None:
@@ -267,14 +268,22 @@ def _draw_right(layer: Layer, img: np.ndarray, zbuf: np.ndarray) -> None:
     lo, hi = span
     ys = np.arange(r0, r1, dtype=np.float32)[:, None]
     xr = np.arange(lo, hi, dtype=np.float32)[None, :]
-    covered, d, u, v = _sample_layer(layer, xr, ys)
-    win = covered & (d > zbuf[r0:r1, lo:hi])
+    xl = layer.surface.left_x(xr, ys)  # rows, cols: the left x each right pixel sees on this surface
+    d = layer.surface.at(xl, ys)
+    u = xl - np.float32(layer.x0)  # box coordinates
+    wb = layer.mask.shape[1]
+    iu = np.floor(u + 0.5).astype(np.int32)
+    rows = layer.mask[r0 - layer.y0:r1 - layer.y0]  # integer rows: only x needs a lookup
+    covered = np.take_along_axis(rows, np.clip(iu, 0, wb - 1), axis=1) & (iu >= 0) & (iu < wb)
+    z = zbuf[r0:r1, lo:hi]
+    win = covered & (d > z)
     if not win.any():
         return
+    v = np.broadcast_to(ys - np.float32(layer.y0), u.shape)
     tex = cv2.remap(layer.texture, np.ascontiguousarray(u, np.float32), np.ascontiguousarray(v, np.float32),
                     interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)  # rows, cols, 3
-    zbuf[r0:r1, lo:hi][win] = d[win]
-    img[r0:r1, lo:hi][win] = tex.reshape(win.shape + (3,))[win]
+    np.copyto(z, d, where=win)
+    np.copyto(img[r0:r1, lo:hi], tex.reshape(win.shape + (3,)), where=win[..., None])
 
 
 def _occlusion(layers: list[Layer], disp: np.ndarray, ids: np.ndarray) -> np.ndarray:
@@ -295,7 +304,7 @@ def _occlusion(layers: list[Layer], disp: np.ndarray, ids: np.ndarray) -> np.nda
             continue
         yy, xx = np.nonzero(cand)
         ys = (yy + r0).astype(np.float32)
-        covered, d, _, _ = _sample_layer(layer, xr[rows][yy, xx], ys)
+        covered, d = _sample_layer(layer, xr[rows][yy, xx], ys)
         hidden = covered & (d > disp[rows][yy, xx] + 1e-3)
         occ[yy[hidden] + r0, xx[hidden]] = True
     return occ
@@ -471,15 +480,19 @@ def _thin_mask(rng: np.random.Generator, config: SyntheticConfig, c: float) -> t
 
 
 def _photometric(rng: np.random.Generator, img: np.ndarray, config: SyntheticConfig) -> np.ndarray:
-    """Per-view camera differences: gain (per channel), gamma, slight blur, sensor noise. H×W×3 float."""
+    """Per-view camera differences: gain (per channel) and gamma (one lookup table), slight blur, sensor
+    noise. H×W×3 float 0..255 → H×W×3 float32."""
     gain = 1.0 + rng.uniform(-config.max_gain, config.max_gain) \
         + rng.uniform(-config.max_gain / 3, config.max_gain / 3, size=3)
     gamma = 1.0 + rng.uniform(-config.max_gamma, config.max_gamma)
-    out = 255.0 * np.power(np.clip(img, 0, 255) / 255.0, gamma) * gain.astype(np.float32)
+    levels = np.arange(256, dtype=np.float64)[:, None] / 255.0
+    lut = np.clip(np.rint(255.0 * levels ** gamma * gain[None, :]), 0, 255).astype(np.uint8)  # 256,3
+    out = cv2.LUT(_to_uint8(img), lut.reshape(256, 1, 3))  # H,W,3 uint8
     sigma = rng.uniform(0.0, config.max_blur_sigma)
     if sigma > 0.05:
-        out = cv2.GaussianBlur(out.astype(np.float32), (0, 0), sigmaX=sigma)
+        out = cv2.GaussianBlur(out, (0, 0), sigmaX=sigma)
     noise = rng.uniform(0.0, config.max_noise_sigma)
+    out = out.astype(np.float32)
     if noise > 0:
-        out = out + rng.standard_normal(out.shape, dtype=np.float32) * np.float32(noise)
-    return out.astype(np.float32, copy=False)
+        out += rng.standard_normal(out.shape, dtype=np.float32) * np.float32(noise)
+    return out

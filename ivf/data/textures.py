@@ -92,12 +92,17 @@ def sample_texture(rng: np.random.Generator, h: int, w: int, natural_prob: float
 def natural_crop(rng: np.random.Generator, h: int, w: int, photo: np.ndarray) -> np.ndarray:
     """A randomly scaled (2^U(-1, 1)), rotated and recoloured h×w crop of `photo` (H×W×3 uint8).
 
-    Returns h×w×3 float32 0..255. Regions beyond the photo are mirrored.
+    Returns h×w×3 float32 0..255. The crop always lies inside the photo (mirrored borders would make
+    symmetric, self-similar textures): the scale is raised where the rotated box would not fit.
     """
     ph, pw = photo.shape[:2]
-    scale = 2.0 ** rng.uniform(-1.0, 1.0)  # output pixels per photo pixel
     angle = rng.uniform(-math.pi, math.pi) if rng.random() < 0.5 else rng.uniform(-0.3, 0.3)
-    cx, cy = rng.uniform(0.2, 0.8) * pw, rng.uniform(0.2, 0.8) * ph
+    ca, sa = abs(math.cos(angle)), abs(math.sin(angle))
+    fit = max((ca * w + sa * h + 2) / pw, (sa * w + ca * h + 2) / ph)  # smallest scale that fits
+    scale = max(2.0 ** rng.uniform(-1.0, 1.0), fit)  # output pixels per photo pixel
+    ex, ey = (ca * w + sa * h) / (2 * scale), (sa * w + ca * h) / (2 * scale)  # half extents in the photo
+    cx = rng.uniform(ex, max(ex, pw - 1 - ex))
+    cy = rng.uniform(ey, max(ey, ph - 1 - ey))
     cos, sin = math.cos(angle) / scale, math.sin(angle) / scale
     # Inverse map: photo = centre + R/scale · (out − out_centre)
     ox, oy = (w - 1) / 2.0, (h - 1) / 2.0

@@ -84,14 +84,14 @@ def image_tensor(img: np.ndarray, device: str | torch.device = "cpu") -> torch.T
     return torch.from_numpy(rgb).permute(2, 0, 1)[None].to(device)  # 1,3,H,W
 
 
-def degraded_right(right: np.ndarray, factor: float, color: str, **spec_fields: Any) -> np.ndarray:
+def degraded_right(right: np.ndarray, factor: float, color: str) -> np.ndarray:
     """The right view as an asymmetric rig would deliver it: `degrade(right, Degradation(factor, color))`.
 
     right: H,W[,3] in 0..255. Returns about H/k × W/k × 3. k = 1 with rgb returns the original view.
     """
     from ivf.degradation import Degradation, degrade
 
-    return degrade(as_rgb(right), Degradation(factor=factor, color=color, **spec_fields))
+    return degrade(as_rgb(right), Degradation(factor=factor, color=color))
 
 
 # --- one forward pass -----------------------------------------------------------------------------------------

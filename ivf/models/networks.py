@@ -18,6 +18,10 @@ def build_network(name: str, checkpoint: str | Path | None = None, device: str =
     state = None
     if checkpoint is not None:
         ckpt = read_checkpoint(checkpoint)
+        family = {"mc+a": "mc"}.get
+        if ckpt.arch is not None and family(ckpt.arch, ckpt.arch) != family(name, name):
+            raise UserError(f"checkpoint {checkpoint} does not fit model {name!r}: it holds a {ckpt.arch!r} "
+                            f"model (first key {next(iter(ckpt.state_dict), '?')!r}); use --model {ckpt.arch}")
         if ckpt.config is not None:
             cfg_dict = dict(ckpt.config)
             cfg_dict.update(overrides)

@@ -1,0 +1,206 @@
+"""Networks: official state-dict compatibility, checkpoints, the Prediction/trace contract, IVF behaviour."""
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from ivf.errors import UserError
+from ivf.losses import model_loss
+from ivf.models import load
+from ivf.models.checkpoint import read_checkpoint, save_checkpoint, warm_start
+
+REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
+TINY = dict(hidden=(16,), context_widths=(8, 8, 16), head_hidden=16, motion_ch=16, motion_mid=8, mask_hidden=16)
+
+
+def tiny(name="ivf", **kw):
+    torch.manual_seed(0)
+    extra = dict(message_ch=8) if name == "ivf" else {}
+    return load(name, size="small", **{**TINY, **extra, **kw})
+
+
+def pair(h=64, w=96, shift=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    left = torch.rand(1, 3, h, w + shift, generator=g) * 255
+    left = torch.nn.functional.avg_pool2d(left, 3, 1, 1)
+    right = left[..., : w].clone()
+    left = left[..., shift:].contiguous()  # x_right = x_left - shift
+    return left, right, torch.full((1, 1, h, w), float(shift))
+
+
+@pytest.mark.parametrize("name,ref", [("igev", "igev_stereo"), ("mc", "mc_stereo")])
+def test_state_dict_equals_official_listing(name, ref, tmp_path):
+    listing = REFERENCE / f"{ref}_state_dict.json"
+    if not listing.exists():
+        pytest.skip("no reference listings")
+    data = json.loads(listing.read_text())
+    model = load(name, size="full")
+    own = {k: list(v.shape) for k, v in model.state_dict().items()}
+    want = {k: s for k, s in data["entries"]}
+    assert own == want
+    assert len(own) == data["num_entries"]
+    assert sum(p.numel() for p in model.parameters()) == data["total_parameters"]
+    # an official-style bare state dict with the DataParallel prefix loads strictly
+    path = tmp_path / "official.pth"
+    torch.save({f"module.{k}": v for k, v in model.state_dict().items()}, path)
+    again = load(name, checkpoint=path, size="full")
+    for k, v in model.state_dict().items():
+        assert torch.equal(again.state_dict()[k], v)
+
+
+def test_checkpoint_round_trip_and_mismatch_error(tmp_path):
+    model = tiny("ivf")
+    path = tmp_path / "ivf.pt"
+    save_checkpoint(path, model, {"steps": 3})
+    ck = read_checkpoint(path)
+    assert ck.arch == "ivf" and ck.meta["steps"] == 3
+    again = load("ivf", checkpoint=path)
+    assert again.config == model.config
+    for k, v in model.state_dict().items():
+        assert torch.equal(again.state_dict()[k], v)
+    with pytest.raises(UserError, match="does not fit model 'igev'"):
+        load("igev", checkpoint=path, size="small")
+    bare = tmp_path / "bare.pth"  # no config inside: the default small IVF is built and must not fit
+    torch.save(model.state_dict(), bare)
+    with pytest.raises(UserError, match="does not fit model 'ivf': .*'cnet\\.[a-z0-9_.]+'"):
+        load("ivf", checkpoint=bare, size="small")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(UserError, match="cannot read checkpoint"):
+        load("ivf", checkpoint=bad)
+
+
+def test_unknown_model_and_options():
+    with pytest.raises(UserError, match="unknown model"):
+        load("raftx")
+    with pytest.raises(UserError, match="unknown option"):
+        load("ivf", size="small", not_a_field=3)
+    with pytest.raises(UserError, match="fusion"):
+        load("ivf", size="small", fusion=9)
+
+
+@pytest.mark.parametrize("name", ["igev", "mc", "mc+a", "ivf"])
+def test_prediction_contract_train_and_eval(name):
+    model = tiny(name)
+    left, right, _ = pair()
+    small_right = torch.nn.functional.interpolate(right, scale_factor=0.5, mode="bilinear")
+    with torch.no_grad():
+        pred = model(left, small_right, iters=3, trace=True)
+    assert pred.disparity.shape == (1, 1, 64, 96)
+    assert len(pred.trace) == 3 and [r.iteration for r in pred.trace] == [1, 2, 3]
+    curves = pred.cost_at(10, 20)
+    for c in curves.values():
+        assert abs(c.probabilities.sum() - 1) < 1e-4 and c.disparities[1] == model.config.stride
+    model.train()
+    pred = model(left, right, iters=3)
+    assert pred.trace is None and pred.volumes is None
+    seq = pred.disp_cat_seq or pred.disp_cor_seq
+    assert len(seq) == 3 and seq[0].shape == (1, 1, 64, 96)
+
+
+def test_ivf_trace_phases_and_radii():
+    model = tiny("ivf")  # small cascade: 3 iters r=6 (3 peaks), 5 iters r=2, then r=1 (1 peak); phase 2 from 4
+    left, right, _ = pair()
+    with torch.no_grad():
+        pred = model(left, right, iters=10, trace=True)
+    assert [r.phase for r in pred.trace] == [1, 1, 1] + [2] * 7
+    assert [r.radius for r in pred.trace] == [6, 6, 6, 2, 2, 2, 2, 2, 1, 1]
+    assert [r.peaks.shape[1] for r in pred.trace] == [3] * 8 + [1] * 2
+    assert all(r.disp_cat is not None and r.disp_cor is not None for r in pred.trace)
+
+
+def _dcat(model, left, right, left_degraded, iters=6):
+    with torch.no_grad():
+        pred = model(left, right, iters=iters, trace=True, left_degraded=left_degraded)
+    return [r.disp_cat for r in pred.trace]
+
+
+def test_phase1_gru2_ignores_gru1_cost_phase2_uses_it():
+    model = tiny("ivf", phase2_start=4)
+    left, right, _ = pair()
+    base = _dcat(model, left, right, left)
+    other = _dcat(model, left, right, left * 0.5 + 40)  # only the correlation branch sees I_L'
+    for i in range(3):  # phase 1: D_cat identical
+        assert torch.equal(base[i], other[i])
+    assert not torch.allclose(base[4], other[4])  # phase 2: GRU1's cost reaches GRU2
+
+
+def test_gru1_sees_dcat_every_iteration():
+    model = tiny("ivf")
+    left, right, _ = pair()
+    seen, dcat = [], []
+    for i in range(len(model.config.cascade)):
+        enc = getattr(model, f"update_block_{i}").encoder
+        enc.register_forward_hook(lambda m, args, out: seen.append(args[0][:, -1:].clone()))
+    model.update_block.register_forward_hook(lambda m, args, out: dcat.append((args[3] + out[2]).clone()))
+    with torch.no_grad():
+        model(left, right, iters=5)
+    assert len(seen) == len(dcat) == 5
+    for s, d in zip(seen, dcat):
+        assert torch.allclose(s, d.float())
+    # fusion scheme 1 (no exchange): GRU1 gets zeros instead
+    model1 = tiny("ivf", fusion=1)
+    seen.clear()
+    for i in range(len(model1.config.cascade)):
+        getattr(model1, f"update_block_{i}").encoder.register_forward_hook(
+            lambda m, args, out: seen.append(args[0][:, -1:].clone()))
+    with torch.no_grad():
+        model1(left, right, iters=3)
+    assert all(torch.count_nonzero(s) == 0 for s in seen)
+
+
+def test_ablation_switches_change_what_they_name():
+    left, right, _ = pair()
+    ld2 = left * 0.5 + 40
+    plain = tiny("ivf", input_mode="plain")
+    assert torch.equal(_dcat(plain, left, right, left)[-1], _dcat(plain, left, right, ld2)[-1])
+    ours = tiny("ivf", input_mode="ivf", phase2_start=2)
+    assert not torch.allclose(_dcat(ours, left, right, left)[-1], _dcat(ours, left, right, ld2)[-1])
+    # fusion 3 (GRU2 -> GRU1 only): GRU2 never depends on GRU1
+    f3 = tiny("ivf", fusion=3)
+    assert torch.equal(_dcat(f3, left, right, left)[-1], _dcat(f3, left, right, ld2)[-1])
+    # K: the multi-peak stages use K peaks
+    from ivf.models.configs import with_peaks
+    k2 = tiny("ivf", cascade=with_peaks(tiny("ivf").config.cascade, 2))
+    with torch.no_grad():
+        pred = k2(left, right, iters=2, trace=True)
+    assert pred.trace[0].peaks.shape[1] == 2
+
+
+def test_gradients_reach_both_branches():
+    model = tiny("ivf", phase2_start=2)
+    model.train()
+    left, right, gt = pair()
+    pred = model(left, right, iters=3)
+    loss, _ = model_loss("ivf", pred, gt)
+    loss.backward()
+    for part in ("fnet", "feature", "cnet", "update_block", "update_block_0", "message_encoders"):
+        grads = [p.grad for p in getattr(model, part).parameters() if p.grad is not None]
+        assert grads and sum(float(g.abs().sum()) for g in grads) > 0, part
+
+
+def test_warm_start_copies_matching_branches():
+    model = tiny("ivf")
+    igev = tiny("igev")
+    report = warm_start(model, igev.state_dict())
+    assert any(k.startswith("feature.") for k in report["loaded"])
+    assert torch.equal(model.state_dict()["feature.conv_stem.weight"], igev.state_dict()["feature.conv_stem.weight"])
+
+
+@pytest.mark.slow
+def test_tiny_ivf_overfits_one_pair():
+    torch.manual_seed(0)
+    model = tiny("ivf")
+    model.train()
+    left, right, gt = pair(64, 96, shift=9)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    losses = []
+    for _ in range(40):
+        opt.zero_grad()
+        loss, _ = model_loss("ivf", model(left, right, iters=3, left_degraded=left), gt)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        losses.append(float(loss))
+    assert min(losses[-5:]) < 0.5 * losses[0], losses
