@@ -103,10 +103,9 @@ def start_app(args: argparse.Namespace, *, block: bool = False, session_kwargs: 
     from ivf import rerun_log
 
     if args.connect:
-        try:
-            viewer_url = rerun_log.check_viewer_url(args.connect)
-        except UserError:
-            raise
+        viewer_url = rerun_log.check_viewer_url(args.connect)
+        if not rerun_log.viewer_reachable(viewer_url, timeout_s=2.0):
+            raise UserError(f"no Rerun viewer answers at {viewer_url}: start one (e.g. `rerun`) or drop --connect")
         notes.append(f"runs are sent to the Rerun viewer at {viewer_url}")
     elif args.spawn:
         viewer_url = rerun_log.spawn_native_viewer(args.rerun_port or 9876)

@@ -10,7 +10,7 @@ import math
 import queue
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -153,9 +153,9 @@ class Prepared:
 
 def prepare_inputs(pair: Pair, settings: RunSettings) -> Prepared:
     """Simulate the degradation on a symmetric pair; take a smaller/grey right view as it is (k inferred)."""
-    from ivf.degradation import align, degrade, infer_degradation, match_quality
+    from ivf.degradation import align, degrade, match_quality
 
-    given_spec = infer_degradation(pair.left.shape[:2], pair.right)
+    given_spec = pair.given_spec
     right3 = np.repeat(pair.right, 3, axis=2) if pair.right.shape[2] == 1 else pair.right
     if given_spec.is_identity:
         spec = settings.degradation()
@@ -355,12 +355,20 @@ def _cloud(disp: np.ndarray, image: np.ndarray, calib, err: np.ndarray | None):
     """(points N,3 m, {"image": N,3, "error": N,3}) with the pixel order of ivf.geometry.backproject."""
     from ivf.geometry import backproject, colorize_error, disparity_to_depth
 
-    points, colors = backproject(disp, image, calib)
+    max_depth = cloud_max_depth(calib)
+    points, colors = backproject(disp, image, calib, max_depth_m=max_depth)
     cols = {"image": colors}
     if err is not None:
-        keep = np.isfinite(disparity_to_depth(disp, calib))
+        depth = disparity_to_depth(disp, calib)
+        with np.errstate(invalid="ignore"):
+            keep = np.isfinite(depth) & (depth <= max_depth)
         cols["error"] = colorize_error(err)[keep]
     return points, cols
+
+
+def cloud_max_depth(calib) -> float:
+    """Depth (m) of a 1 px disparity: farther points (sky, d -> 0) would dwarf the scene, so clouds stop there."""
+    return float(calib.fx * calib.baseline_m / max(1.0 + calib.doffs, 1e-6))
 
 
 def _metrics_row(model: str, res: ModelResult, gt, iters: int | None, cached: bool) -> dict:
@@ -414,12 +422,15 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
 
     Yields RunUpdates; the last has done=True, the metrics table and the download files.
     """
-    from ivf.geometry import colorize_disparity, colorize_error
+    from ivf.geometry import colorize_disparity, colorize_error, write_ply
     from ivf.io import write_kitti_disparity, write_pfm
     from ivf.metrics import error_map
     from ivf import rerun_log
 
     t0 = time.perf_counter()
+    h, w = pair.left.shape[:2]
+    if settings.probe is not None and not (0 <= settings.probe[0] < w and 0 <= settings.probe[1] < h):
+        raise UserError(f"probe pixel {settings.probe} is outside the {w}x{h} left image")
     with session.heavy():
         prep = prepare_inputs(pair, settings)
         state = session.new_run(pair, settings, prep.right_given, prep.spec)
@@ -451,8 +462,11 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
         preview_res, preview_cached = _run_cached(session, pair, prep, settings, "sgbm")
         rng = _disp_range(pair, preview_res.disparity)
         colorize = lambda d: colorize_disparity(d, vmin=rng[0], vmax=rng[1])  # noqa: E731
-        with rerun_log.RunLog(state.run_id, state.rrd_path, models, viewer_url=session.viewer_url,
+        shown = models if "sgbm" in models else ("sgbm_preview", *models)
+        with rerun_log.RunLog(state.run_id, state.rrd_path, shown, viewer_url=session.viewer_url,
                               has_gt=gt is not None, disp_range=rng) as log:
+            if log.viewer_error:
+                warnings.append(log.viewer_error)
             log.log_inputs(pair.left, prep.right_given, prep.right_up, prep.left_degraded)
             log.log_probe_pixel(*probe_xy)
             if gt is not None:
@@ -482,7 +496,8 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
                                 gallery[name] = (colorize(_disp_np(disp)), f"{name} · iteration {rec.iteration}")
                                 gallery.pop("_preview", None)
                             last_yield[0] = now
-                            yield update(f"{name}: iteration {rec.iteration}/{settings.iters} (phase {rec.phase})",
+                            phase = f" (phase {rec.phase})" if rec.phase else ""
+                            yield update(f"{name}: iteration {rec.iteration}/{settings.iters}{phase}",
                                          stage="iteration", model=name, iteration=rec.iteration)
                     elif kind == "result":
                         result, cached = obj
@@ -502,8 +517,6 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
                 stem = name.replace("+", "_")
                 files.append(str(write_pfm(state.out_dir / f"{stem}_disparity.pfm", disp)))
                 files.append(str(write_kitti_disparity(state.out_dir / f"{stem}_disparity_16bit.png", disp)))
-                from ivf.geometry import write_ply
-
                 files.append(str(write_ply(state.out_dir / f"{stem}_cloud.ply", pts, cols["image"])))
                 log.log_metrics(metrics_markdown(rows))
                 log.flush()
@@ -512,7 +525,8 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
 
             if gt is not None:
                 gpts, gcols = _cloud(gt, pair.left, calib, None)
-                log.log_cloud("gt", gpts, gcols["image"])
+                width = float(np.ptp(np.percentile(gpts[:, 0], [5, 95]))) if len(gpts) > 1 else 1.0
+                log.log_cloud("gt", gpts, gcols["image"], offset_x=1.15 * width)
             _update_viser(session, state, calib)
             # after every disparity is out: the extra volume passes that the probe's ideal/asym/degraded need
             for name, res in state.results.items():
@@ -528,6 +542,8 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
                             warnings.append(f"{name}: no cost volumes for the probe ({exc})")
                         res.case_seconds = time.perf_counter() - t
             probe = probe_run(session, state.run_id, *probe_xy, log=log)
+            if log.viewer_error and log.viewer_error not in warnings:
+                warnings.append(log.viewer_error)
             log.log_metrics(metrics_markdown(rows))
         files.append(str(state.rrd_path))
         total = time.perf_counter() - t0

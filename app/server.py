@@ -6,9 +6,7 @@ import inspect
 import logging
 import traceback
 from dataclasses import dataclass, field
-from typing import Any, Callable
-
-import numpy as np
+from typing import Callable
 
 from app import handlers
 from app.samples import Sample, by_name, default_sample

@@ -95,11 +95,22 @@ class Pair:
             self.key = h.hexdigest()[:16]
 
     @property
-    def is_asymmetric(self) -> bool:
-        """True when the right view given is already smaller than the left or grey (real asymmetric rig)."""
+    def given_spec(self) -> Degradation:
+        """The degradation the right view already has relative to the left (k from the sizes; grey only counts
+        when the left view is in colour: a grey camera pair such as ETH3D's is symmetric)."""
+        from dataclasses import replace
+
         from ivf.degradation import infer_degradation
 
-        return not infer_degradation(self.left.shape[:2], self.right).is_identity
+        spec = infer_degradation(self.left.shape[:2], self.right)
+        if spec.color == "gray" and infer_degradation(self.left.shape[:2], self.left).color == "gray":
+            spec = replace(spec, color="rgb")
+        return spec
+
+    @property
+    def is_asymmetric(self) -> bool:
+        """True when the right view given is already smaller than the left, or grey beside a colour left view."""
+        return not self.given_spec.is_identity
 
 
 @dataclass
@@ -184,7 +195,7 @@ class Session:
 
     def __init__(self, out_dir: str | Path, *, device: str = "cpu", size: str = "small", precision: str = "fp32",
                  checkpoints: dict[str, Path] | None = None, viewer_url: str | None = None,
-                 model_factory: Callable[..., Any] = default_model_factory, cache_entries: int = 24,
+                 model_factory: Callable[..., Any] = default_model_factory, cache_entries: int = 12,
                  max_pixels: int = 640_000, max_upload_bytes: int = 25 * 2**20, keep_runs: int = 32) -> None:
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)

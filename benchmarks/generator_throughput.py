@@ -11,6 +11,8 @@ Measured, in one run and one process with OpenCV on one thread:
              worker does when training from the pre-generated corpus (a small corpus is written to a
              temporary folder first; first reads come from the page cache, as in training)
 The photographs are loaded once before timing (per process, as in a worker). Seeds 0..N-1.
+Each figure is given per wall-clock second and per CPU second of this process: on a shared machine the
+second is what one dedicated core delivers. The augmentation crop is 16 px smaller than the pair in each dimension.
 """
 from __future__ import annotations
 
@@ -53,7 +55,6 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
     cv2.setNumThreads(1)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     from ivf.data import textures
     from ivf.data.augment import AugmentConfig, Augmentor
     from ivf.data.corpus import write_corpus

@@ -109,8 +109,11 @@ def _rgb(img: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------------- blueprint
 def run_blueprint(models: Sequence[str], *, has_gt: bool = False) -> rrb.Blueprint:
-    """Default layout of a run: inputs | per-model outputs | iterations | cost probe | 3D + metrics."""
+    """Default layout of a run: inputs | per-model outputs (| GT) over iterations | cost probe | 3D + metrics.
+
+    Iteration and probe tabs are made for the iterative networks only (SGBM has neither)."""
     ms = [model_entity(m) for m in models]
+    nets = [m for m in ms if m not in ("sgbm", "sgbm_preview")]
     inputs = rrb.Tabs(
         rrb.Spatial2DView(origin="inputs/left", name="left (click target)"),
         rrb.Spatial2DView(origin="inputs/right", name="right as given"),
@@ -118,37 +121,32 @@ def run_blueprint(models: Sequence[str], *, has_gt: bool = False) -> rrb.Bluepri
         rrb.Spatial2DView(origin="inputs/left_degraded", name="I_L'"),
         name="inputs",
     )
-    outputs = rrb.Grid(
-        *[rrb.Spatial2DView(origin=f"models/{m}/disparity", name=f"{m} disparity") for m in ms],
-        *([rrb.Spatial2DView(origin=f"models/{m}/error", name=f"{m} error") for m in ms] if has_gt else []),
-        grid_columns=max(1, len(ms)),
-        name="disparities",
-    )
-    per_model_iters = []
-    for m in ms:
-        views = [
-            rrb.Spatial2DView(origin=f"models/{m}/iterations/{b}", name=f"{m} {b}") for b in BRANCHES.values()
-        ]
-        views.append(rrb.TimeSeriesView(origin=f"models/{m}/iterations", name=f"{m} radius / phase / EPE",
-                                        contents=["$origin/radius", "$origin/phase", "$origin/epe/**"]))
-        per_model_iters.append(rrb.Horizontal(*views, name=m))
-    iterations = rrb.Tabs(*per_model_iters, name="iterations") if per_model_iters else rrb.Tabs(name="iterations")
-    probes = []
-    for m in ms:
-        probes.append(rrb.Vertical(
+    maps = [rrb.Spatial2DView(origin=f"models/{m}/disparity", name=f"{m} disparity") for m in ms]
+    if has_gt:
+        maps += [rrb.Spatial2DView(origin=f"models/{m}/error", name=f"{m} error (0–5 px)") for m in ms]
+        maps.append(rrb.Spatial2DView(origin="inputs/gt_disparity", name="GT disparity"))
+    outputs = rrb.Grid(*maps, grid_columns=max(1, len(ms)) + (1 if has_gt else 0), name="disparities")
+    world = rrb.Spatial3DView(origin="world", name="point clouds (left camera)")
+    metrics = rrb.TextDocumentView(origin="metrics", name="metrics")
+    bottom = []
+    if nets:
+        per_model_iters = []
+        for m in nets:
+            views = [rrb.Spatial2DView(origin=f"models/{m}/iterations/{b}", name=f"{m} {b}") for b in BRANCHES.values()]
+            views.append(rrb.TimeSeriesView(origin=f"models/{m}/iterations", name=f"{m} radius / phase / EPE",
+                                            contents=["$origin/radius", "$origin/phase", "$origin/epe/**"]))
+            per_model_iters.append(rrb.Horizontal(*views, name=m))
+        probes = [rrb.Vertical(
             rrb.BarChartView(origin=f"models/{m}/probe/cor", name=f"{m} C_cor at probe"),
             rrb.BarChartView(origin=f"models/{m}/probe/cat", name=f"{m} C_cat at probe"),
             rrb.TextDocumentView(origin=f"models/{m}/probe/dd", name=f"{m} DD (KL)"),
-            row_shares=[2, 2, 1], name=m,
-        ))
-    probe = rrb.Tabs(*probes, name="cost probe") if probes else rrb.Tabs(name="cost probe")
-    world = rrb.Spatial3DView(origin="world", name="point clouds")
-    metrics = rrb.TextDocumentView(origin="metrics", name="metrics")
+            row_shares=[2, 2, 1], name=m) for m in nets]
+        bottom = [rrb.Tabs(*per_model_iters, name="iterations"), rrb.Tabs(*probes, name="cost probe")]
+    shares = [2, 1, 1] if bottom else [1]
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(inputs, outputs, column_shares=[1, 2]),
-            rrb.Horizontal(iterations, probe, rrb.Vertical(world, metrics, row_shares=[3, 1]),
-                           column_shares=[2, 1, 1]),
+            rrb.Horizontal(*bottom, rrb.Vertical(world, metrics, row_shares=[3, 1]), column_shares=shares),
             row_shares=[1, 1],
         ),
         rrb.TimePanel(timeline=TIMELINE, state="collapsed"),
@@ -169,6 +167,16 @@ def sweep_blueprint() -> rrb.Blueprint:
 
 
 # ----------------------------------------------------------------------------------------------- recordings
+def viewer_reachable(url: str, timeout_s: float = 0.5) -> bool:
+    """True when something listens at a rerun+http://HOST:PORT/proxy URL (a quick TCP connect)."""
+    parsed = urllib.parse.urlparse(url)
+    try:
+        with socket.create_connection((parsed.hostname or "127.0.0.1", parsed.port or 9876), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
 def _sinks(rrd_path: Path, viewer_url: str | None) -> list:
     sinks = [rr.FileSink(str(rrd_path))]
     if viewer_url:
@@ -176,7 +184,45 @@ def _sinks(rrd_path: Path, viewer_url: str | None) -> list:
     return sinks
 
 
-class RunLog:
+class _Stream:
+    """A recording tee'd to a file and maybe a live viewer; a viewer that is gone never blocks the run
+    (an unreachable viewer is left out at the start; one that dies later is reported once, then skipped)."""
+
+    def _open(self, run_id: str, rrd_path: Path, viewer_url: str | None, blueprint) -> None:
+        self.viewer_error: str | None = None
+        if viewer_url and not viewer_reachable(viewer_url):
+            self.viewer_error = f"no Rerun viewer at {viewer_url}: this run goes to its .rrd file only"
+            viewer_url = None
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
+        self.rec.set_sinks(*_sinks(rrd_path, viewer_url), default_blueprint=blueprint)
+        self._closed = False
+
+    def flush(self) -> None:
+        """Push everything logged so far to the sinks (call after each streamed step)."""
+        if self.viewer_error is not None or self._closed:
+            return  # the file sink writes its batches anyway and is flushed on close
+        try:
+            self.rec.flush(timeout_sec=5.0)
+        except RuntimeError as exc:  # the gRPC sink lost its viewer
+            self.viewer_error = f"the Rerun viewer stopped answering ({exc}); the rest goes to the .rrd only"
+
+    def close(self) -> None:
+        """Flush and close every sink (writes the .rrd footer)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self.viewer_error is None:
+                self.rec.flush(timeout_sec=5.0)
+        except RuntimeError as exc:
+            self.viewer_error = str(exc)
+        try:
+            self.rec.disconnect()
+        except RuntimeError as exc:
+            self.viewer_error = self.viewer_error or str(exc)
+
+
+class RunLog(_Stream):
     """One run's recording: tee'd to an .rrd file and (optionally) to a live viewer at `viewer_url`.
 
     Use as a context manager or call `close()`; the .rrd is complete (footer written) after close.
@@ -192,13 +238,10 @@ class RunLog:
         self.rrd_path.parent.mkdir(parents=True, exist_ok=True)
         self.iteration_max_side = iteration_max_side
         self.disp_range = disp_range
-        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
-        self.rec.set_sinks(*_sinks(self.rrd_path, viewer_url),
-                           default_blueprint=run_blueprint(models, has_gt=has_gt))
+        self._open(run_id, self.rrd_path, viewer_url, run_blueprint(models, has_gt=has_gt))
         self.rec.log("world", rr.ViewCoordinates.RDF, static=True)
         for m in models:
             self._series_style(m)
-        self._closed = False
 
     # -- context manager
     def __enter__(self) -> "RunLog":
@@ -206,17 +249,6 @@ class RunLog:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-    def close(self) -> None:
-        """Flush and close every sink (writes the .rrd footer)."""
-        if not self._closed:
-            self.rec.flush()
-            self.rec.disconnect()
-            self._closed = True
-
-    def flush(self) -> None:
-        """Push everything logged so far to the sinks (call after each streamed step)."""
-        self.rec.flush()
 
     # -- helpers
     def _static(self, path: str, arch) -> None:
@@ -263,7 +295,8 @@ class RunLog:
         m = model_entity(model)
         self._static(f"models/{m}/disparity", self._disp_image(_map2d(disp_px)))
         if error_px is not None:
-            self._static(f"models/{m}/error", self._disp_image(_map2d(error_px), "magma", rng=(0.0, 8.0)))
+            # the same scale as ivf.geometry.colorize_error (turbo, 0..5 px) so the page and the viewer agree
+            self._static(f"models/{m}/error", self._disp_image(_map2d(error_px), "turbo", rng=(0.0, 5.0)))
 
     def log_iteration(self, model: str, record: IterationRecord, *, epe: Mapping[str, float] | None = None) -> None:
         """One refinement iteration on the `iteration` timeline: D_cat^i, D_cor^i, peaks, radius, phase.
@@ -324,9 +357,12 @@ class RunLog:
         self._static("world/camera/image", rr.Image(_rgb(image)))
 
     def log_cloud(self, name: str, points: np.ndarray, colors: np.ndarray | None = None,
-                  radius: float | None = None) -> None:
-        """Point cloud N,3 (camera frame, metres or the calibration's baseline unit), colours N,3 uint8."""
+                  radius: float | None = None, offset_x: float = 0.0) -> None:
+        """Point cloud N,3 (left camera frame, metres), colours N,3 uint8; offset_x shifts it sideways (the GT
+        cloud is shown beside the model's)."""
         pts = np.asarray(points, np.float32).reshape(-1, 3)
+        if offset_x:
+            self._static(f"world/{model_entity(name)}", rr.Transform3D(translation=[float(offset_x), 0.0, 0.0]))
         kw = {}
         if colors is not None:  # RGBA: rerun packs N,4 uint8 ~100x faster than N,3
             rgb = np.clip(np.asarray(colors).reshape(-1, 3), 0, 255).astype(np.uint8)
@@ -345,20 +381,18 @@ class RunLog:
         self._static(f"notes/{path}", rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN))
 
 
-class SweepLog:
+class SweepLog(_Stream):
     """A severity sweep as its own recording: EPE and D1 per model against the factor (timeline factor_x100)."""
 
     def __init__(self, run_id: str, rrd_path: str | Path, models: Sequence[str], *,
                  viewer_url: str | None = None) -> None:
         self.rrd_path = Path(rrd_path)
         self.rrd_path.parent.mkdir(parents=True, exist_ok=True)
-        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
-        self.rec.set_sinks(*_sinks(self.rrd_path, viewer_url), default_blueprint=sweep_blueprint())
+        self._open(run_id, self.rrd_path, viewer_url, sweep_blueprint())
         for i, mdl in enumerate(models):
             c = [MODEL_COLORS[i % len(MODEL_COLORS)]]
             self.rec.log(f"sweep/epe/{model_entity(mdl)}", rr.SeriesLines(names=mdl, colors=c), static=True)
             self.rec.log(f"sweep/d1/{model_entity(mdl)}", rr.SeriesLines(names=mdl, colors=c), static=True)
-        self._closed = False
 
     def log_point(self, model: str, factor: float, epe: float, d1: float | None = None) -> None:
         """One (factor, EPE, D1 %) point of a model's curve."""
@@ -367,13 +401,7 @@ class SweepLog:
         if d1 is not None:
             self.rec.log(f"sweep/d1/{model_entity(model)}", rr.Scalars(float(d1)))
         self.rec.reset_time()
-        self.rec.flush()
-
-    def close(self) -> None:
-        if not self._closed:
-            self.rec.flush()
-            self.rec.disconnect()
-            self._closed = True
+        self.flush()
 
     def __enter__(self) -> "SweepLog":
         return self

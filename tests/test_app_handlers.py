@@ -21,7 +21,6 @@ pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
 H, W, D_TRUE = 64, 96, 4.0
-torch.set_num_threads(1)
 
 
 class FakeNet(torch.nn.Module):
@@ -389,3 +388,31 @@ def test_real_networks_stream_through_the_app(tmp_path):
         for case in ("asym", "degraded"):
             assert np.isfinite(probe.dd["ivf"][vol][case]) and probe.dd["ivf"][vol][case] >= 0
     assert all(np.isfinite(r["probability"]) for r in probe.rows)
+
+
+def test_a_grey_camera_pair_is_symmetric(session):
+    pair = tiny_pair()
+    grey = lambda img: np.repeat(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)[..., None], 3, axis=2)  # noqa: E731
+    gpair = Pair("grey", grey(pair.left), grey(pair.right), pair.gt, pair.calib)
+    assert not gpair.is_asymmetric  # both cameras grey (ETH3D): the simulator still applies
+    prep = handlers.prepare_inputs(gpair, settings(factor=2.0))
+    assert prep.simulated and prep.right_given.shape[:2] == (H // 2, W // 2)
+    assert len(list(handlers.sweep_stream(session, gpair, settings(models=("sgbm",)), factors=(1,)))) == 3
+
+
+def test_probe_outside_the_image_is_refused_before_running(session):
+    with pytest.raises(UserError, match="outside the 96x64"):
+        list(handlers.run_stream(session, tiny_pair(), settings(probe=(500, 5))))
+    assert session.forward_calls == 0
+
+
+def test_cloud_drops_sub_pixel_disparities_and_keeps_error_colours_aligned():
+    calib = Calibration(fx=50.0, fy=50.0, cx=1.5, cy=0.5, baseline=0.1, width=4, height=2)
+    disp = np.array([[4.0, 0.5, np.nan, 2.0], [8.0, 4.0, 4.0, 0.0]], np.float32)
+    err = np.array([[0.0, 9.0, 9.0, 5.0], [0.0, 0.0, 0.0, 9.0]], np.float32)
+    pts, cols = handlers._cloud(disp, np.zeros((2, 4, 3), np.uint8), calib, err)
+    assert len(pts) == 5 and len(cols["error"]) == 5  # 0.5 px (10 m), NaN and 0 are gone
+    np.testing.assert_allclose(np.sort(pts[:, 2]), np.sort(50 * 0.1 / np.array([4, 2, 8, 4, 4])))
+    from ivf.geometry import colorize_error
+
+    np.testing.assert_array_equal(cols["error"][1], colorize_error(err)[0, 3])  # the 2 px pixel, error 5 px

@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from ivf.data.augment import AugmentConfig, Augmentor, sample_degradation
+from ivf.data.augment import AugmentConfig, Augmentor, sample_degradation, source_size
 from ivf.data.synthetic import Layer, Surface, SyntheticConfig, generate, render
 from ivf.degradation import Degradation, align, degrade, match_quality
 from ivf.errors import UserError
@@ -192,6 +192,19 @@ def test_degradation_sampling_distribution():
     listed = AugmentConfig(factors=(2.0, 4.0), colors=(("bayer", 1.0),))
     s = {(d.factor, d.color) for d in (sample_degradation(listed, rng) for _ in range(50))}
     assert s == {(2.0, "bayer"), (4.0, "bayer")}
+
+
+def test_source_size_allows_the_whole_scale_range():
+    cfg = AugmentConfig()
+    h, w = source_size(cfg)
+    assert (h, w) == (235, 304)
+    rng = np.random.default_rng(0)
+    sample = {"left": np.zeros((h, w, 3), np.uint8), "right": np.zeros((h, w, 3), np.uint8),
+              "disp": np.full((h, w), 10.0, np.float32)}
+    small = AugmentConfig(min_scale=-0.2, max_scale=-0.2, stretch_prob=0.0, degrade=False)
+    out = Augmentor(small)(sample, rng)
+    assert out["left"].shape == (192, 256, 3)
+    np.testing.assert_allclose(out["disp"], 10.0 * round(w * 2 ** -0.2) / w, rtol=1e-5)  # scaled down, not clamped
 
 
 def test_bad_config_and_sample():

@@ -120,3 +120,13 @@ def test_padding_round_trip_odd_sizes():
     assert xp.shape[-2:] == (64, 64)
     assert torch.equal(pad.unpad(xp), x)
     assert pad.pad == (5, 6, 13, 14)  # split evenly
+
+
+def test_convex_upsample_equals_raft_formulation():
+    g = torch.Generator().manual_seed(3)
+    disp, mask, f = torch.rand(2, 1, 3, 5, generator=g) * 10, torch.randn(2, 9 * 16, 3, 5, generator=g), 4
+    # RAFT's reference: mask as B,1,9,f,f,h,w, softmax over the 9 neighbours, 7-D permute
+    m = torch.softmax(mask.view(2, 1, 9, f, f, 3, 5), dim=2)
+    nb = F.unfold(f * disp, 3, padding=1).view(2, 1, 9, 1, 1, 3, 5)
+    ref = (m * nb).sum(2).permute(0, 1, 4, 2, 5, 3).reshape(2, 1, 3 * f, 5 * f)
+    assert torch.allclose(convex_upsample(disp, mask, f), ref, atol=1e-5)

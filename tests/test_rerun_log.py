@@ -176,3 +176,40 @@ def test_check_viewer_url():
 def test_bad_max_side_is_rejected(tmp_path):
     with pytest.raises(ValueError, match="iteration_max_side"):
         rl.RunLog("r", tmp_path / "x.rrd", ["ivf"], iteration_max_side=2)
+
+
+@pytest.mark.parametrize("models", [[], ["sgbm"], ["sgbm", "ivf", "mc+a"]])
+@pytest.mark.parametrize("has_gt", [False, True])
+def test_blueprint_builds_for_any_model_set(models, has_gt):
+    import rerun.blueprint as rrb
+
+    assert isinstance(rl.run_blueprint(models, has_gt=has_gt), rrb.Blueprint)
+
+
+def test_an_unreachable_viewer_never_blocks_the_run(tmp_path):
+    import time
+
+    port = rl.free_port()  # nothing listens there
+    t = time.perf_counter()
+    with rl.RunLog("r", tmp_path / "x.rrd", ["ivf"], viewer_url=f"rerun+http://127.0.0.1:{port}/proxy") as log:
+        log.log_iteration("ivf", record(1, 1))
+        log.flush()
+        assert log.viewer_error and "no Rerun viewer" in log.viewer_error
+    assert time.perf_counter() - t < 3.0
+    assert "/models/ivf/iterations/gru2_cat/phase1/disparity" in entities(tmp_path / "x.rrd")
+
+
+def test_viewer_hub_binds_localhost_and_stops(tmp_path):
+    import socket
+
+    hub = rl.start_viewer_hub("127.0.0.1", 0, 0)
+    try:
+        assert hub.web_url.startswith("http://127.0.0.1:") and rl.viewer_reachable(hub.grpc_url)
+        with rl.RunLog("live", tmp_path / "live.rrd", ["ivf"], viewer_url=hub.grpc_url) as log:
+            log.log_iteration("ivf", record(1, 1))
+            log.flush()
+            assert log.viewer_error is None
+    finally:
+        hub.close()
+    with socket.socket() as s:
+        assert s.connect_ex(("127.0.0.1", hub.grpc_port)) != 0

@@ -48,6 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-every", type=int, default=10, help="CSV log row every N steps (default 10)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (under torchrun: cuda)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--stop-at", type=int, default=None, metavar="STEP",
+                        help="save and stop at this step (the schedule still spans --steps); resume later")
 
 
 def config_from_args(args: argparse.Namespace):
@@ -66,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     """Train; returns 0 when the run reached --steps or stopped cleanly on a signal (resume with --resume)."""
     from ivf.training import train
 
-    result = train(config_from_args(args))
+    result = train(config_from_args(args), stop_at=args.stop_at)
     if os.environ.get("RANK", "0") == "0":
         state = "stopped" if result.interrupted else "finished"
         print(f"{state} at step {result.step}: {result.out}/model.pt (mean recent loss {result.last_loss:.4g})",

@@ -139,6 +139,17 @@ class Augmentor:
         }
 
 
+def source_size(cfg: AugmentConfig) -> tuple[int, int]:
+    """(height, width) of the smallest source image whose whole scale range 2^[min_scale, max_scale] can be
+    used: smaller sources force the scale up (the crop, 8 px of margin and the y-jitter rows must fit).
+
+    E.g. 235×304 for the default 192×256 crop. Generate synthetic pairs at least this large.
+    """
+    ch, cw = cfg.crop
+    shrink = 2.0 ** min(cfg.min_scale, 0.0)
+    return int(math.ceil((ch + 8 + 2 * cfg.yjitter) / shrink)), int(math.ceil((cw + 8) / shrink))
+
+
 def sample_degradation(cfg: AugmentConfig, rng: np.random.Generator) -> Degradation:
     """A random Degradation for the right view (factor, colour, optional blur / noise / JPEG)."""
     seed = int(rng.integers(0, 2**31 - 1))

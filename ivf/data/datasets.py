@@ -35,7 +35,7 @@ from torch.utils.data import ConcatDataset, Dataset
 
 from ivf import io
 from ivf.data import corpus
-from ivf.data.augment import Augmentor
+from ivf.data.augment import Augmentor, source_size
 from ivf.data.synthetic import SyntheticConfig, generate
 from ivf.errors import UserError
 
@@ -465,7 +465,7 @@ def build_dataset(spec: str, *, augment: Augmentor | None = None, seed: int = 0,
     """Parse the trainer's --data string into one dataset (a ConcatDataset when several are given).
 
     spec: comma-separated entries `name[:ROOT][*N]`, e.g. "synthetic,sceneflow:/data/sf,kitti2015:/data/k15*4".
-      synthetic[:LENGTH]  on-the-fly scenes (synthetic_config or the crop size of `augment`)
+      synthetic[:LENGTH]  on-the-fly scenes (synthetic_config, else generated at augment's `source_size`)
       corpus:DIR          the pre-generated corpus (ivf.data.corpus)
       sceneflow:ROOT, kitti2012:ROOT, kitti2015:ROOT, middlebury[F|H|Q]:ROOT, eth3d:ROOT, scenes:ROOT
       *N                  repeat the entry N times (weighting, as IGEV weights KITTI and Middlebury)
@@ -501,8 +501,8 @@ def _one_dataset(name: str, arg: str, augment, seed, synthetic_config, synthetic
             except ValueError:
                 raise UserError(f"synthetic takes an optional length (synthetic:100000), got {arg!r}") from None
         config = synthetic_config
-        if config is None:
-            h, w = augment.config.crop if augment is not None else (192, 256)
+        if config is None:  # large enough for the augmentation's whole scale range
+            h, w = source_size(augment.config) if augment is not None else (192, 256)
             config = SyntheticConfig(height=h, width=w, max_disp=max_disp)
         return SyntheticDataset(config, length, first_seed=seed * 10_000_019, augment=augment, seed=seed,
                                 max_disp=max_disp)

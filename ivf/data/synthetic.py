@@ -163,7 +163,8 @@ class Layer:
 
     def __post_init__(self) -> None:
         if self.mask.ndim != 2 or self.texture.shape != self.mask.shape + (3,):
-            raise ValueError(f"layer mask h×w and texture h×w×3 must agree: {self.mask.shape} vs {self.texture.shape}")
+            raise ValueError(f"layer mask h×w and texture h×w×3 must agree: {self.mask.shape} vs "
+                             f"{self.texture.shape}")
 
 
 @dataclass

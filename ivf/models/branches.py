@@ -43,7 +43,8 @@ class ConcatOutputs:
     match_right: torch.Tensor
     gev: torch.Tensor  # B,G,D,h,w geometry encoding volume (C_cat)
     init_logits: torch.Tensor  # B,D,h,w classifier output
-    left_feat: torch.Tensor  # B,C,h,w (for the init-disparity upsampler)
+    left_feat: torch.Tensor  # B,C,h,w U-Net + stem features of the left view (init upsampler, shared corr)
+    right_feat: torch.Tensor  # B,C,h,w the same for the right view
     stems_left: list[torch.Tensor]  # [B,c,H/2,W/2, B,c,H/4,W/4, ...]
 
 
@@ -76,12 +77,16 @@ def _stems(host: nn.Module, img: torch.Tensor, n: int) -> list[torch.Tensor]:
     return out
 
 
+def image_features(host: nn.Module, cfg: NetworkConfig, img: torch.Tensor):
+    """U-Net pyramid, stems and the 1/s matching input cat(U-Net 1/s, last stem) of one view."""
+    feats, stems = host.feature(img), _stems(host, img, cfg.downsample)
+    return feats, stems, torch.cat((feats[0], stems[-1]), 1)  # ..., B,C,h,w
+
+
 def concat_forward(host: nn.Module, cfg: NetworkConfig, left: torch.Tensor, right: torch.Tensor) -> ConcatOutputs:
     """left/right normalised B,3,H,W -> group-wise volume regularised by the hourglass, and init logits."""
-    fl, fr = host.feature(left), host.feature(right)
-    sl, sr = _stems(host, left, cfg.downsample), _stems(host, right, cfg.downsample)
-    left0 = torch.cat((fl[0], sl[-1]), 1)  # B,C,h,w
-    right0 = torch.cat((fr[0], sr[-1]), 1)
+    fl, sl, left0 = image_features(host, cfg, left)
+    _, _, right0 = image_features(host, cfg, right)
     match_left = host.desc(host.conv(left0))  # B,C,h,w
     match_right = host.desc(host.conv(right0))
     with full_precision(left):
@@ -90,7 +95,7 @@ def concat_forward(host: nn.Module, cfg: NetworkConfig, left: torch.Tensor, righ
     guides = fl[1:] if cfg.stride == 4 else [fl[1], fl[2], F.avg_pool2d(fl[2], 2)]
     gev = host.cost_agg(vol, guides)  # B,G,D,h,w
     init_logits = host.classifier(gev).squeeze(1)  # B,D,h,w
-    return ConcatOutputs(match_left, match_right, gev, init_logits, left0, sl)
+    return ConcatOutputs(match_left, match_right, gev, init_logits, left0, right0, sl)
 
 
 def build_init_upsampler(host: nn.Module, cfg: NetworkConfig, cc: ConcatConfig, match_ch: int) -> None:
@@ -164,15 +169,33 @@ def context_states(heads_out: list[tuple[torch.Tensor, torch.Tensor]], zqr: nn.M
 
 # ---------------------------------------------------------------- correlation branch + GRU1 (MC)
 
-def build_corr_branch(host: nn.Module, cfg: NetworkConfig, rc: CorrConfig) -> None:
+SHARED = "shared"  # CorrConfig.backbone value: reuse the concatenation branch's U-Net (IVF small)
+
+
+def build_corr_branch(host: nn.Module, cfg: NetworkConfig, rc: CorrConfig, match_ch: int | None = None) -> None:
+    """MC's ConvNeXt U-Net (`fnet`), or with backbone "shared" a projection of the concatenation branch's
+    U-Net features (the views still differ: the correlation sees I_L', the concatenation I_L)."""
     from ivf.nn.extractors import ConvNeXtUNet
 
-    host.fnet = ConvNeXtUNet(rc.backbone, rc.feat_ch, out_stride=cfg.stride)
+    if rc.backbone == SHARED:
+        if match_ch is None:
+            raise ValueError("a shared correlation backbone needs the concatenation branch")
+        host.fnet = nn.Sequential(BasicConv(match_ch, rc.feat_ch, norm="in", kernel_size=3, stride=1, padding=1),
+                                  nn.Conv2d(rc.feat_ch, rc.feat_ch, 1))
+    else:
+        host.fnet = ConvNeXtUNet(rc.backbone, rc.feat_ch, out_stride=cfg.stride)
+    host.corr_shared = rc.backbone == SHARED
 
 
-def corr_volume(host: nn.Module, cfg: NetworkConfig, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-    """Normalised B,3,H,W views -> B,1,D,h,w plain correlation (fp32)."""
-    fl, fr = host.fnet(left), host.fnet(right)
+def corr_volume(host: nn.Module, cfg: NetworkConfig, left: torch.Tensor, right: torch.Tensor,
+                co: ConcatOutputs | None = None) -> torch.Tensor:
+    """Normalised B,3,H,W views -> B,1,D,h,w plain correlation (fp32). With a shared backbone the right
+    view's features come from `co` (already computed by the concatenation branch)."""
+    if host.corr_shared:
+        fl = host.fnet(image_features(host, cfg, left)[2])
+        fr = host.fnet(co.right_feat)
+    else:
+        fl, fr = host.fnet(left), host.fnet(right)
     with full_precision(left):
         return correlation_volume(fl.float(), fr.float(), cfg.levels)
 

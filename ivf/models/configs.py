@@ -33,7 +33,11 @@ class ConcatConfig:
 
 @dataclass(frozen=True)
 class CorrConfig:
-    """Correlation branch: ConvNeXt U-Net encoder -> plain correlation volume (MC-Stereo)."""
+    """Correlation branch: ConvNeXt U-Net encoder -> plain correlation volume (MC-Stereo).
+
+    backbone "shared" (IVF small): a projection of the concatenation branch's MobileNet U-Net features,
+    run on the correlation branch's own input (I_L') — one backbone instead of two on a CPU.
+    """
 
     backbone: str = "convnext_base"
     feat_ch: int = 256
@@ -153,8 +157,8 @@ def with_peaks(cascade: tuple[CascadeStage, ...], k: int) -> tuple[CascadeStage,
     return tuple(CascadeStage(s.iters, k if s.peaks == first else s.peaks, s.radius) for s in cascade)
 
 
-SMALL = dict(size="small", downsample=3, hidden=(48, 48), context_widths=(32, 48, 64), head_hidden=64,
-             motion_ch=64, motion_mid=32, mask_hidden=64, train_iters=8, valid_iters=16)
+SMALL = dict(size="small", downsample=3, hidden=(48,), context_widths=(32, 48, 64), head_hidden=48,
+             motion_ch=48, motion_mid=24, mask_hidden=48, train_iters=8, valid_iters=16)
 SMALL_CONCAT = ConcatConfig(backbone="mobilenetv2_050", stem_ch=(16, 24, 32), groups=8, hourglass_ch=8)
 SMALL_CORR = CorrConfig(backbone="convnext_atto", feat_ch=64)
 SMALL_CASCADE = (CascadeStage(3, 3, 6), CascadeStage(5, 3, 2), CascadeStage(None, 1, 1))
@@ -180,8 +184,8 @@ def make_config(name: str, size: str = "full", **overrides):
     elif name == "ivf":
         cls = IVFConfig
         if size == "small":
-            base.update(concat=SMALL_CONCAT, corr=SMALL_CORR, cascade=SMALL_CASCADE, message_ch=32,
-                        phase2_start=4, gev_radius=3)
+            base.update(concat=SMALL_CONCAT, corr=CorrConfig(backbone="shared", feat_ch=64), cascade=SMALL_CASCADE,
+                        message_ch=32, phase2_start=4, gev_radius=3)
     else:
         raise UserError(f"no network config for {name!r}")
     names = {f.name for f in fields(cls)}

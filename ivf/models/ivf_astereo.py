@@ -39,7 +39,7 @@ class IVFAStereo(StereoNetwork):
         self.context_zqr_convs = build_zqr(cfg, hidden)
         build_init_upsampler(self, cfg, cfg.concat, self.desc.out_channels)
         build_gru2_upsampler(self, cfg, cfg.concat, self.gru2_mask_ch)
-        build_corr_branch(self, cfg, cfg.corr)
+        build_corr_branch(self, cfg, cfg.corr, match_ch=self.desc.out_channels)
         build_gru1(self, cfg, cfg.cascade, cfg.cost_c1, extra_disp_ch=1)
         self.cor_context_zqr_convs = build_zqr(cfg, hidden)
         # m_R: GRU1's refined cost and candidate offsets -> message for GRU2, one encoder per cascade stage
@@ -57,7 +57,7 @@ class IVFAStereo(StereoNetwork):
     def _volumes(self, l, r, ld):
         cat_left, cor_left = self._branch_inputs(l, ld)
         co = concat_forward(self, self.config, cat_left, r)
-        return {"cor": corr_volume(self, self.config, cor_left, r)[:, 0], "cat": co.init_logits}
+        return {"cor": corr_volume(self, self.config, cor_left, r, co)[:, 0], "cat": co.init_logits}
 
     def phase(self, iteration: int) -> int:
         """1 or 2 for a 1-based iteration."""
@@ -82,7 +82,7 @@ class IVFAStereo(StereoNetwork):
         cat_left, cor_left = self._branch_inputs(l, ld)
         co = concat_forward(self, cfg, cat_left, r)
         init = soft_argmin(co.init_logits)  # B,1,h,w D_cat^0 (level units)
-        vol = corr_volume(self, cfg, cor_left, r)  # B,1,D,h,w C_cor
+        vol = corr_volume(self, cfg, cor_left, r, co)  # B,1,D,h,w C_cor
         trunk = self.cnet.trunk(l)
         net2, inp2 = context_states(self.cnet.heads(trunk), self.context_zqr_convs)
         net1, inp1 = context_states(self.cor_heads(trunk), self.cor_context_zqr_convs)

@@ -8,13 +8,14 @@ import torch.nn.functional as F
 def convex_upsample(disp: torch.Tensor, mask: torch.Tensor, factor: int) -> torch.Tensor:
     """RAFT convex upsampling: each full-res pixel is a softmax-weighted mix of its parent's 3x3 neighbours.
 
-    disp: B,1,h,w (low-res pixel units); mask: B,9*f*f,h,w -> B,1,h*f,w*f in full-resolution pixels.
+    disp: B,1,h,w (low-res pixel units); mask: B,9*f*f,h,w (RAFT's channel order: neighbour-major)
+    -> B,1,h*f,w*f in full-resolution pixels. Written with pixel_shuffle instead of RAFT's 7-D permute
+    (same result, no large strided copies).
     """
     b, _, h, w = disp.shape
-    mask = torch.softmax(mask.view(b, 1, 9, factor, factor, h, w).float(), dim=2)
-    up = F.unfold(factor * disp.float(), 3, padding=1).view(b, 1, 9, 1, 1, h, w)
-    up = (mask * up).sum(2)  # B,1,f,f,h,w
-    return up.permute(0, 1, 4, 2, 5, 3).reshape(b, 1, h * factor, w * factor)
+    weights = torch.softmax(mask.float().view(b, 9, factor * factor, h, w), dim=1)  # B,9,f*f,h,w
+    neighbours = F.unfold(factor * disp.float(), 3, padding=1).view(b, 9, 1, h, w)  # B,9,1,h,w
+    return F.pixel_shuffle((weights * neighbours).sum(1), factor)  # B,1,H,W
 
 
 def context_upsample(disp: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

@@ -98,12 +98,31 @@ def build_components(config: TrainConfig, device: torch.device, *, warm_start: b
     from ivf.models.checkpoint import save_checkpoint
 
     # fp32 weights; the trainer's autocast supplies the mixed precision
-    model = ivf.models.load(config.model, checkpoint=config.init if warm_start else None, device=str(device),
-                            size=config.size, precision="fp32")
+    model = init_model(config, device, warm_start)
     augment = Augmentor(AugmentConfig(crop=config.crop, max_disp=config.max_disp))
     dataset = build_dataset(config.data, augment=augment, seed=config.seed, max_disp=config.max_disp)
     loss_fn = functools.partial(ivf.losses.model_loss, max_disp=config.max_disp, gamma=config.gamma)
     return Components(model=model, dataset=dataset, loss_fn=loss_fn, save_model=save_checkpoint)
+
+
+def init_model(config: TrainConfig, device: torch.device, warm_start: bool) -> nn.Module:
+    """The model of `config`; with --init, its weights: one checkpoint of the same architecture (strict), or
+    for ivf a comma-separated list of checkpoints (e.g. official IGEV and MC-Stereo) copied by name and shape."""
+    import ivf.models
+    from ivf.models.checkpoint import read_checkpoint, warm_start as copy_matching
+
+    paths = [p for p in (config.init or "").split(",") if p] if warm_start else []
+    if len(paths) <= 1 and not (paths and config.model == "ivf"):
+        return ivf.models.load(config.model, checkpoint=paths[0] if paths else None, device=str(device),
+                               size=config.size, precision="fp32")
+    model = ivf.models.load(config.model, device=str(device), size=config.size, precision="fp32")
+    report = copy_matching(model, *[read_checkpoint(p).state_dict for p in paths])
+    total = len(model.state_dict())
+    print(f"ivf train: warm start copied {len(set(report['loaded']))} of {total} tensors from {', '.join(paths)} "
+          f"({len(report['skipped'])} source tensors did not fit)", file=sys.stderr)
+    if not report["loaded"]:
+        raise UserError(f"--init {config.init}: no tensor fits the {config.model} {config.size} model")
+    return model
 
 
 def freeze_batchnorm2d(model: nn.Module) -> None:
