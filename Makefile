@@ -3,10 +3,9 @@
 VENV := .venv
 PYTHON := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-SAMPLE := assets/samples/tartanair_oldtown_001116
 
 # The main job (one line, easy to change).
-DEMO = $(VENV)/bin/ivf infer --left $(SAMPLE)/left.png --right $(SAMPLE)/right.png --factor 2 --color gray --gt $(SAMPLE)/disp.npy --model sgbm --out out/demo
+DEMO = $(VENV)/bin/ivf app --open-browser
 
 .PHONY: demo test
 

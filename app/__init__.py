@@ -1,0 +1,1 @@
+"""The IVF-AStereo explorer: Gradio page (server), handlers, session cache, viser view, bundled samples."""

@@ -20,7 +20,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 DEST = ROOT / "assets" / "checkpoints"
-EVAL_CMD = ("ivf eval --data ../shared/data/stereo --models ivf,igev,mc,sgbm --factors 1,2,4,8 --color gray "
+EVAL_CMD = ("ivf eval --data ../shared/data/stereo --models ivf,igev,mc,sgbm --factors 1,2,4,8 --color gray --iters 16 "
             "--json out/eval_small.json")
 
 
