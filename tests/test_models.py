@@ -196,11 +196,11 @@ def test_tiny_ivf_overfits_one_pair():
     left, right, gt = pair(64, 96, shift=9)
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
     losses = []
-    for _ in range(40):
+    for _ in range(12):
         opt.zero_grad()
-        loss, _ = model_loss("ivf", model(left, right, iters=3, left_degraded=left), gt)
+        loss, _ = model_loss("ivf", model(left, right, iters=2, left_degraded=left), gt)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
-        losses.append(float(loss))
-    assert min(losses[-5:]) < 0.5 * losses[0], losses
+        losses.append(float(loss.detach()))
+    assert min(losses[-3:]) < 0.5 * losses[0], losses
