@@ -412,7 +412,7 @@ def _case_volumes(model, pair: Pair, prep: Prepared) -> dict:
     if prep.right_original is not None:
         out["ideal"] = cost_volumes(model, pair.left, prep.right_original)
     out["asym"] = cost_volumes(model, pair.left, prep.right_given)
-    out["degraded"] = cost_volumes(model, prep.left_degraded, prep.right_given)
+    out["degraded"] = cost_volumes(model, prep.left_degraded, prep.right_given, left_degraded=prep.left_degraded)
     return out
 
 

@@ -87,13 +87,19 @@ def volume_valid_mask(gt_px: np.ndarray, volume_hw: tuple[int, int], divisor: in
     return cells[rows, cols]
 
 
-def cost_volumes(model: Any, left: np.ndarray, right: np.ndarray) -> dict[str, torch.Tensor]:
-    """`model.cost_volumes` on numpy images (0..255; right as given) -> {"cor"/"cat": 1,D,h,w logits, CPU}."""
+def cost_volumes(model: Any, left: np.ndarray, right: np.ndarray,
+                 left_degraded: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+    """`model.cost_volumes` on numpy images (0..255; right as given) -> {"cor"/"cat": 1,D,h,w logits, CPU}.
+
+    left_degraded: I_L' for models whose correlation branch takes it (ivf, mc+a); pass the left view itself
+    when it is already degraded (case (c)), so it is not degraded a second time.
+    """
     if not hasattr(model, "cost_volumes"):
         raise UserError(f"model {getattr(model, 'name', model)!r} exposes no cost volumes: use igev or ivf")
     device = model_device(model)
+    ld = None if left_degraded is None else image_tensor(left_degraded, device)
     with torch.inference_mode():
-        vols = model.cost_volumes(image_tensor(left, device), image_tensor(right, device))
+        vols = model.cost_volumes(image_tensor(left, device), image_tensor(right, device), left_degraded=ld)
     return {name: v.detach().float().cpu() for name, v in vols.items() if name in VOLUMES}
 
 
@@ -118,7 +124,7 @@ def distortion_maps(model: Any, left: np.ndarray, right: np.ndarray, factor: flo
     ideal = cost_volumes(model, left, right)
     if not ideal:
         raise UserError(f"model {getattr(model, 'name', model)!r} returned none of the volumes {VOLUMES}")
-    cases = {"asym": cost_volumes(model, left, small), "degsym": cost_volumes(model, left_matched, small)}
+    cases = {"asym": cost_volumes(model, left, small), "degsym": cost_volumes(model, left_matched, small, left_degraded=left_matched)}
     # Networks build their volumes on the padded input grid: keep only the cells over the image.
     divisor = int(getattr(getattr(model, "config", None), "pad_divisor", 1))
     volume_hw = tuple(next(iter(ideal.values())).shape[-2:])
