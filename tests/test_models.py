@@ -100,13 +100,13 @@ def test_prediction_contract_train_and_eval(name):
 
 
 def test_ivf_trace_phases_and_radii():
-    model = tiny("ivf")  # small cascade: 3 iters r=6 (3 peaks), 5 iters r=2, then r=1 (1 peak); phase 2 from 4
+    model = tiny("ivf")  # small cascade: 3 iters r=6 (3 peaks), 3 iters r=2, then r=1 (1 peak); phase 2 from 4
     left, right, _ = pair()
     with torch.no_grad():
         pred = model(left, right, iters=10, trace=True)
     assert [r.phase for r in pred.trace] == [1, 1, 1] + [2] * 7
-    assert [r.radius for r in pred.trace] == [6, 6, 6, 2, 2, 2, 2, 2, 1, 1]
-    assert [r.peaks.shape[1] for r in pred.trace] == [3] * 8 + [1] * 2
+    assert [r.radius for r in pred.trace] == [6, 6, 6, 2, 2, 2, 1, 1, 1, 1]
+    assert [r.peaks.shape[1] for r in pred.trace] == [3] * 6 + [1] * 4
     assert all(r.disp_cat is not None and r.disp_cor is not None for r in pred.trace)
 
 

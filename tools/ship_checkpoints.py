@@ -20,7 +20,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 DEST = ROOT / "assets" / "checkpoints"
-EVAL_CMD = ("ivf eval --data ../shared/data/stereo --models ivf,igev,mc,sgbm --factors 1,2,4,8 --color gray --iters 16 "
+EVAL_CMD = ("ivf eval --data ../shared/data/stereo --models ivf,igev,mc,mc+a,sgbm --factors 1,2,4,6,8 --color gray --iters 8 "
             "--json out/eval_small.json")
 
 
@@ -40,7 +40,8 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
         f"| architecture | `{name}`, size `small` ({params / 1e6:.2f} M parameters) |",
         f"| data | `{meta.get('data')}`: ivf.data.synthetic scenes, seeded per sample (the same samples, in the "
         "same order, for ivf, igev and mc), IGEV's spatial/photometric augmentation + asymmetric degradation "
-        "of the right view (random k, grey with p = 0.5, blur/noise/JPEG at random) |",
+        "of the right view (k ~ U(1, 8) bilinear, grey with p = 0.5; no blur/noise/JPEG), defaults of "
+        "`ivf.data.augment.AugmentConfig` |",
         f"| steps | {meta.get('steps')} of a 10,000-step OneCycle schedule ({meta.get('samples_seen')} samples) |",
         f"| batch, crop, iterations | {meta.get('batch')}, {meta.get('crop')}, {meta.get('iters')} |",
         f"| optimiser | AdamW lr {meta.get('lr')} (OneCycle, linear), weight decay 1e-5, grad clip 1.0 |",
@@ -49,6 +50,8 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
         f"| hardware | {meta.get('hardware')} |",
         f"| final training loss (mean of the last {len(rows)} log rows) | {loss:.3f} (training EPE {epe:.2f} px) |",
         f"| seed | {meta.get('seed')} |",
+        f"| inference iterations | {meta.get('iters')} by default (= training iterations; the config stored in the "
+        "file says so) |",
         f"| code | commit {meta.get('commit')} |",
         f"| stored | fp16 weights (loaded as fp32) |", "",
         "## EPE / D1 on ../shared/data/stereo (23 real and synthetic scenes, evaluation only)", "",
@@ -86,6 +89,9 @@ def main() -> int:
             continue
         obj = torch.load(src, map_location="cpu", weights_only=True)
         obj["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in obj["state_dict"].items()}
+        # default inference iterations = those it was trained with: the small cascade's last stage (from
+        # iteration 9 on) never ran in training, so more iterations would use an untrained update block
+        obj["config"]["valid_iters"] = int(obj["meta"].get("iters", obj["config"]["valid_iters"]))
         atomic_torch_save(obj, DEST / f"{name}_small.pt")
         params = sum(v.numel() for k, v in read_checkpoint(src).state_dict.items()
                      if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))

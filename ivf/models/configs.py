@@ -161,7 +161,8 @@ SMALL = dict(size="small", downsample=3, hidden=(48,), context_widths=(32, 48, 6
              motion_ch=48, motion_mid=24, mask_hidden=48, train_iters=8, valid_iters=16)
 SMALL_CONCAT = ConcatConfig(backbone="mobilenetv2_050", stem_ch=(16, 24, 32), groups=8, hourglass_ch=8)
 SMALL_CORR = CorrConfig(backbone="convnext_atto", feat_ch=64)
-SMALL_CASCADE = (CascadeStage(3, 3, 6), CascadeStage(5, 3, 2), CascadeStage(None, 1, 1))
+# 8 training iterations reach every stage (the single-peak stage from iteration 7), as 22 do for the full cascade
+SMALL_CASCADE = (CascadeStage(3, 3, 6), CascadeStage(3, 3, 2), CascadeStage(None, 1, 1))
 
 
 def make_config(name: str, size: str = "full", **overrides):
