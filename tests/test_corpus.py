@@ -84,7 +84,8 @@ def test_dataset_pickles_without_open_maps_and_loads_in_workers(tmp_path: Path):
     clone = pickle.loads(pickle.dumps(ds))
     assert clone._maps == {}
     assert torch.equal(clone[3]["left"], ds[3]["left"])
-    loader = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=1)
+    # spawn: this process already ran OpenCV (ds[0]); a forked worker can inherit a held OpenCV pool lock
+    loader = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=1, multiprocessing_context="spawn")
     batch = next(iter(loader))
     assert batch["left"].shape == (2, 3, 16, 24) and batch["left_degraded"].shape == (2, 3, 16, 24)
 
