@@ -19,7 +19,8 @@ log = logging.getLogger("ivf.app")
 MODEL_LABELS = {"sgbm": "SGBM (OpenCV)", "ivf": "IVF-AStereo", "igev": "IGEV-Stereo", "mc": "MC-Stereo",
                 "mc+a": "MC-Stereo+A"}
 SOURCE_SAMPLE, SOURCE_UPLOAD = "bundled pair", "my upload"
-DEFAULT_MODELS, DEFAULT_PHASE2, DEFAULT_ITERS = ("sgbm", "ivf"), 7, 16
+# the shipped small models were trained with 8 iterations and phase 2 from iteration 4 (their configs)
+DEFAULT_MODELS, DEFAULT_PHASE2, DEFAULT_ITERS = ("sgbm", "ivf"), 4, 8
 HELP = """**How to use.** Pick a bundled pair (gallery) or upload your own (left, right — the right may really be
 smaller or grey —, optional GT disparity and calibration). Set the asymmetry of the right view (downsampling
 factor k, colour, blur/noise/JPEG), tick models, press **Run**. SGBM appears first, then every network iteration
