@@ -15,18 +15,13 @@ import torch
 
 from ivf.losses import model_loss
 from ivf.models import load
-
-
-def freeze_bn(model: torch.nn.Module) -> None:
-    for m in model.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.eval()
+from ivf.training.trainer import freeze_batchnorm2d
 
 
 def make_step(name: str, size: str, batch: int, crop: tuple[int, int], iters: int, precision: str):
     model = load(name, size=size)
     model.train()
-    freeze_bn(model)
+    freeze_batchnorm2d(model)  # as the trainer does
     opt = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=1e-5, eps=1e-8, foreach=True)
     h, w = crop
     g = torch.Generator().manual_seed(0)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import shutil
 import sys
 from pathlib import Path
 
@@ -77,7 +76,7 @@ def main() -> int:
     ap.add_argument("--eval", type=Path, default=None)
     ap.add_argument("--models", default="ivf,igev,mc")
     args = ap.parse_args()
-    from ivf.models.checkpoint import atomic_torch_save, read_checkpoint
+    from ivf.models.checkpoint import atomic_torch_save
 
     summary = json.loads(args.eval.read_text())["summary"] if args.eval else []
     DEST.mkdir(parents=True, exist_ok=True)
@@ -93,12 +92,10 @@ def main() -> int:
         # iteration 9 on) never ran in training, so more iterations would use an untrained update block
         obj["config"]["valid_iters"] = int(obj["meta"].get("iters", obj["config"]["valid_iters"]))
         atomic_torch_save(obj, DEST / f"{name}_small.pt")
-        params = sum(v.numel() for k, v in read_checkpoint(src).state_dict.items()
+        params = sum(v.numel() for k, v in obj["state_dict"].items()
                      if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
         (DEST / f"{name}_small.md").write_text(card(name, obj["meta"], last_rows(run / "train_log.csv"),
                                                     summary, params))
-        for milestone in sorted(run.glob("model_step*.pt")):
-            shutil.copy2(milestone, args.root / f"{name}_{milestone.name}")  # kept outside the repo
         print(f"shipped {name}: step {obj['meta'].get('steps')} -> {DEST / (name + '_small.pt')}")
     return 0
 

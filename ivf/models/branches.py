@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from ivf.models.configs import CascadeStage, ConcatConfig, CorrConfig, NetworkConfig
 from ivf.nn.blocks import BasicConv, Conv2x, FeatureAtt, Hourglass
-from ivf.nn.extractors import MobileNetUNet, stem
+from ivf.nn.extractors import ConvNeXtUNet, MobileNetUNet, stem
 from ivf.nn.lookup import PeakLookup
 from ivf.nn.update import MotionEncoder, MultiLevelUpdate
 from ivf.nn.upsampling import context_upsample, convex_upsample, soft_argmin
@@ -175,8 +175,6 @@ SHARED = "shared"  # CorrConfig.backbone value: reuse the concatenation branch's
 def build_corr_branch(host: nn.Module, cfg: NetworkConfig, rc: CorrConfig, match_ch: int | None = None) -> None:
     """MC's ConvNeXt U-Net (`fnet`), or with backbone "shared" a projection of the concatenation branch's
     U-Net features (the views still differ: the correlation sees I_L', the concatenation I_L)."""
-    from ivf.nn.extractors import ConvNeXtUNet
-
     if rc.backbone == SHARED:
         if match_ch is None:
             raise ValueError("a shared correlation backbone needs the concatenation branch")

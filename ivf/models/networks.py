@@ -15,7 +15,7 @@ def build_network(name: str, checkpoint: str | Path | None = None, device: str =
     """
     from ivf.models.checkpoint import load_into, read_checkpoint
 
-    state = None
+    state, cfg = None, None
     if checkpoint is not None:
         ckpt = read_checkpoint(checkpoint)
         family = {"mc+a": "mc"}.get
@@ -23,26 +23,26 @@ def build_network(name: str, checkpoint: str | Path | None = None, device: str =
             raise UserError(f"checkpoint {checkpoint} does not fit model {name!r}: it holds a {ckpt.arch!r} "
                             f"model (first key {next(iter(ckpt.state_dict), '?')!r}); use --model {ckpt.arch}")
         if ckpt.config is not None:
-            cfg_dict = dict(ckpt.config)
-            cfg_dict.update(overrides)
-            overrides, size = cfg_dict, cfg_dict.get("size", size)
+            cfg = stored_config(name, ckpt.config, overrides)
         state = ckpt
-    model = model_from_config(name, make_config_from(name, size, overrides))
+    model = model_from_config(name, cfg if cfg is not None else make_config(name, size, **overrides))
     if state is not None:
         load_into(model, state)
     return model.to(device).eval().set_precision(precision)
 
 
-def make_config_from(name: str, size: str, values: dict):
-    from ivf.models.configs import config_from_dict, IGEVConfig, IVFConfig, MCConfig
+def stored_config(name: str, stored: dict, overrides: dict):
+    """The config saved in one of our checkpoints, with `overrides` on top (mc / mc+a share weights)."""
+    from ivf.models.configs import IGEVConfig, IVFConfig, MCConfig, config_from_dict
 
-    if values and "size" in values:
-        cls = {"igev": IGEVConfig, "mc": MCConfig, "mc+a": MCConfig, "ivf": IVFConfig}[name]
-        vals = dict(values)
-        if name in ("mc", "mc+a"):
-            vals["degrade_left"] = name == "mc+a"
-        return config_from_dict(cls.__name__, vals)
-    return make_config(name, size, **values)
+    cls = {"igev": IGEVConfig, "mc": MCConfig, "mc+a": MCConfig, "ivf": IVFConfig}[name]
+    values = {**stored, **overrides}
+    if name in ("mc", "mc+a"):
+        values["degrade_left"] = name == "mc+a"
+    unknown = set(values) - set(cls.__dataclass_fields__)
+    if unknown:
+        raise UserError(f"unknown option(s) for {name}: {', '.join(sorted(unknown))}")
+    return config_from_dict(cls.__name__, values)
 
 
 def model_from_config(name: str, cfg):
