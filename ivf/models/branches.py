@@ -46,11 +46,15 @@ class ConcatOutputs:
     left_feat: torch.Tensor  # B,C,h,w U-Net + stem features of the left view (init upsampler, shared corr)
     right_feat: torch.Tensor  # B,C,h,w the same for the right view
     stems_left: list[torch.Tensor]  # [B,c,H/2,W/2, B,c,H/4,W/4, ...]
+    extra_feat: torch.Tensor | None = None  # B,C,h,w the same for concat_forward's `extra` view
 
 
 def build_concat_branch(host: nn.Module, cfg: NetworkConfig, cc: ConcatConfig) -> None:
     s = cfg.stride
-    host.feature = MobileNetUNet(cc.backbone, out_stride=s)
+    if cc.backbone_scale not in (1, 2) or s // cc.backbone_scale not in (4, 8):
+        raise ValueError(f"backbone_scale {cc.backbone_scale} does not fit stride {s}")
+    host.feature = MobileNetUNet(cc.backbone, out_stride=s // cc.backbone_scale)
+    host.backbone_scale = cc.backbone_scale
     n_stems = cfg.downsample
     if len(cc.stem_ch) < n_stems:
         raise ValueError(f"stem_ch needs {n_stems} entries for stride {s}")
@@ -63,7 +67,8 @@ def build_concat_branch(host: nn.Module, cfg: NetworkConfig, cc: ConcatConfig) -
     host.desc = nn.Conv2d(match_ch, match_ch, 1)
     host.corr_stem = BasicConv(cc.groups, cc.groups, is_3d=True, kernel_size=3, stride=1, padding=1)
     host.corr_feature_att = FeatureAtt(cc.groups, match_ch)
-    guides = tuple(feat_ch[1:]) if s == 4 else (feat_ch[1], feat_ch[2], feat_ch[2])
+    # hourglass guides at 2s, 4s, 8s: the U-Net's three coarser outputs, or (stride-8 U-Net) its last one pooled
+    guides = tuple(feat_ch[1:]) if len(feat_ch) == 4 else (feat_ch[1], feat_ch[2], feat_ch[2])
     host.cost_agg = Hourglass(cc.hourglass_ch, guides, out_ch=cc.groups)
     host.classifier = nn.Conv3d(cc.groups, 1, 3, 1, 1, bias=False)
     host.concat_groups = cc.groups
@@ -77,25 +82,46 @@ def _stems(host: nn.Module, img: torch.Tensor, n: int) -> list[torch.Tensor]:
     return out
 
 
-def image_features(host: nn.Module, cfg: NetworkConfig, img: torch.Tensor):
-    """U-Net pyramid, stems and the 1/s matching input cat(U-Net 1/s, last stem) of one view."""
-    feats, stems = host.feature(img), _stems(host, img, cfg.downsample)
-    return feats, stems, torch.cat((feats[0], stems[-1]), 1)  # ..., B,C,h,w
+@dataclass
+class ViewFeatures:
+    pyramid: list[torch.Tensor]  # U-Net outputs [B,c,h,w, B,c',h/2,w/2, ...] from the 1/s grid down
+    stems: list[torch.Tensor]  # [B,c,H/2,W/2, B,c,H/4,W/4, ...]
+    match: torch.Tensor  # B,C,h,w matching input cat(U-Net 1/s, last stem)
 
 
-def concat_forward(host: nn.Module, cfg: NetworkConfig, left: torch.Tensor, right: torch.Tensor) -> ConcatOutputs:
-    """left/right normalised B,3,H,W -> group-wise volume regularised by the hourglass, and init logits."""
-    fl, sl, left0 = image_features(host, cfg, left)
-    _, _, right0 = image_features(host, cfg, right)
+def image_features(host: nn.Module, cfg: NetworkConfig, views: list[torch.Tensor]) -> list[ViewFeatures]:
+    """U-Net pyramid, stems and matching input of each view, run as one batch (the norms are per sample:
+    InstanceNorm, and BatchNorm frozen as in training or eval, so batching changes no result)."""
+    b = views[0].shape[0]
+    img = torch.cat(views) if len(views) > 1 else views[0]  # V*B,3,H,W
+    small = F.avg_pool2d(img, host.backbone_scale) if host.backbone_scale > 1 else img
+    feats, stems = host.feature(small), _stems(host, img, cfg.downsample)
+    match = torch.cat((feats[0], stems[-1]), 1)  # V*B,C,h,w
+
+    def view(t: torch.Tensor, i: int) -> torch.Tensor:
+        return t[i * b:(i + 1) * b]
+
+    return [ViewFeatures([view(f, i) for f in feats], [view(x, i) for x in stems], view(match, i))
+            for i in range(len(views))]
+
+
+def concat_forward(host: nn.Module, cfg: NetworkConfig, left: torch.Tensor, right: torch.Tensor,
+                   extra: torch.Tensor | None = None) -> ConcatOutputs:
+    """left/right normalised B,3,H,W -> group-wise volume regularised by the hourglass, and init logits.
+    `extra`: one more view run through the same extractor in the same batch (IVF's I_L' for a shared
+    correlation backbone); its matching input is returned as `extra_feat`."""
+    views = image_features(host, cfg, [left, right] + ([extra] if extra is not None else []))
+    fl, sl, left0, right0 = views[0].pyramid, views[0].stems, views[0].match, views[1].match
     match_left = host.desc(host.conv(left0))  # B,C,h,w
     match_right = host.desc(host.conv(right0))
     with full_precision(left):
         vol = groupwise_correlation_volume(match_left.float(), match_right.float(), cfg.levels, host.concat_groups)
     vol = host.corr_feature_att(host.corr_stem(vol), left0)  # B,G,D,h,w
-    guides = fl[1:] if cfg.stride == 4 else [fl[1], fl[2], F.avg_pool2d(fl[2], 2)]
+    guides = fl[1:] if len(fl) == 4 else [fl[1], fl[2], F.avg_pool2d(fl[2], 2)]
     gev = host.cost_agg(vol, guides)  # B,G,D,h,w
     init_logits = host.classifier(gev).squeeze(1)  # B,D,h,w
-    return ConcatOutputs(match_left, match_right, gev, init_logits, left0, right0, sl)
+    return ConcatOutputs(match_left, match_right, gev, init_logits, left0, right0, sl,
+                         views[2].match if extra is not None else None)
 
 
 def build_init_upsampler(host: nn.Module, cfg: NetworkConfig, cc: ConcatConfig, match_ch: int) -> None:
@@ -187,10 +213,11 @@ def build_corr_branch(host: nn.Module, cfg: NetworkConfig, rc: CorrConfig, match
 
 def corr_volume(host: nn.Module, cfg: NetworkConfig, left: torch.Tensor, right: torch.Tensor,
                 co: ConcatOutputs | None = None) -> torch.Tensor:
-    """Normalised B,3,H,W views -> B,1,D,h,w plain correlation (fp32). With a shared backbone the right
-    view's features come from `co` (already computed by the concatenation branch)."""
+    """Normalised B,3,H,W views -> B,1,D,h,w plain correlation (fp32). With a shared backbone the features
+    come from `co` (computed by the concatenation branch): its `extra_feat` view if it ran one, else `left`
+    is the concatenation branch's own left view."""
     if host.corr_shared:
-        fl = host.fnet(image_features(host, cfg, left)[2])
+        fl = host.fnet(co.extra_feat if co.extra_feat is not None else co.left_feat)
         fr = host.fnet(co.right_feat)
     else:
         fl, fr = host.fnet(left), host.fnet(right)

@@ -29,6 +29,7 @@ class ConcatConfig:
     stem_ch: tuple[int, ...] = (32, 48)  # per stem stride 2, 4 (, 8)
     groups: int = 8
     hourglass_ch: int = 8
+    backbone_scale: int = 1  # the U-Net sees the view average-pooled by this factor (1 or 2); stems stay full-res
 
 
 @dataclass(frozen=True)
@@ -159,7 +160,10 @@ def with_peaks(cascade: tuple[CascadeStage, ...], k: int) -> tuple[CascadeStage,
 
 SMALL = dict(size="small", downsample=3, hidden=(48,), context_widths=(32, 48, 64), head_hidden=48,
              motion_ch=48, motion_mid=24, mask_hidden=48, train_iters=8, valid_iters=16)
-SMALL_CONCAT = ConcatConfig(backbone="mobilenetv2_050", stem_ch=(16, 24, 32), groups=8, hourglass_ch=8)
+# the U-Net runs on the half-resolution view: its IGEV stride-4 layout then lands on the 1/8 grid (1/8..1/64),
+# while the full-resolution stems keep the fine detail — a third of the CPU cost of a full-resolution pass
+SMALL_CONCAT = ConcatConfig(backbone="mobilenetv2_050", stem_ch=(16, 24, 32), groups=8, hourglass_ch=8,
+                            backbone_scale=2)
 SMALL_CORR = CorrConfig(backbone="convnext_atto", feat_ch=64)
 # 8 training iterations reach every stage (the single-peak stage from iteration 7), as 22 do for the full cascade
 SMALL_CASCADE = (CascadeStage(3, 3, 6), CascadeStage(3, 3, 2), CascadeStage(None, 1, 1))

@@ -54,9 +54,14 @@ class IVFAStereo(StereoNetwork):
         cor_left = l if mode in ("plain", "swapped") else ld
         return cat_left, cor_left
 
+    def _concat(self, cat_left, cor_left, r):
+        """The concatenation branch; with a shared backbone I_L' (when it differs) joins its feature batch."""
+        extra = cor_left if self.corr_shared and cor_left is not cat_left else None
+        return concat_forward(self, self.config, cat_left, r, extra=extra)
+
     def _volumes(self, l, r, ld):
         cat_left, cor_left = self._branch_inputs(l, ld)
-        co = concat_forward(self, self.config, cat_left, r)
+        co = self._concat(cat_left, cor_left, r)
         return {"cor": corr_volume(self, self.config, cor_left, r, co)[:, 0], "cat": co.init_logits}
 
     def phase(self, iteration: int) -> int:
@@ -80,7 +85,7 @@ class IVFAStereo(StereoNetwork):
     def _forward(self, l, r, ld, *, iters: int, rec: Recorder, trace: bool) -> Prediction:
         cfg = self.config
         cat_left, cor_left = self._branch_inputs(l, ld)
-        co = concat_forward(self, cfg, cat_left, r)
+        co = self._concat(cat_left, cor_left, r)
         init = soft_argmin(co.init_logits)  # B,1,h,w D_cat^0 (level units)
         vol = corr_volume(self, cfg, cor_left, r, co)  # B,1,D,h,w C_cor
         trunk = self.cnet.trunk(l)

@@ -369,6 +369,8 @@ class Trainer:
             num_workers=cfg.workers, collate_fn=collate_samples, pin_memory=ctx.device.type == "cuda",
             persistent_workers=cfg.workers > 0, worker_init_fn=worker_init if cfg.workers > 0 else None,
             prefetch_factor=2 if cfg.workers > 0 else None,
+            # workers must not be forked from a process that already ran OpenCV/OpenMP threads (it can deadlock)
+            multiprocessing_context="forkserver" if cfg.workers > 0 else None,
             generator=torch.Generator())  # own generator: creating the iterator must not draw from the global RNG
 
     def _meta(self) -> dict[str, Any]:
