@@ -204,3 +204,34 @@ def test_tiny_ivf_overfits_one_pair():
         opt.step()
         losses.append(float(loss.detach()))
     assert min(losses[-3:]) < 0.5 * losses[0], losses
+
+
+def test_batched_views_equal_separate_passes_and_half_res_backbone():
+    """image_features runs the views as one batch: each view's features equal a pass on its own (norms are
+    per sample), and the small concatenation branch's U-Net sees the half-resolution view."""
+    from ivf.models.branches import image_features
+    model = tiny("igev").eval()
+    assert model.config.concat.backbone_scale == 2 and model.feature.out_stride == 4
+    left, right, _ = pair()
+    with torch.no_grad():
+        both = image_features(model, model.config, [left, right])
+        alone = image_features(model, model.config, [right])[0]
+    assert torch.allclose(both[1].match, alone.match, rtol=1e-4, atol=1e-4)
+    assert all(torch.allclose(a, b, rtol=1e-4, atol=1e-4) for a, b in zip(both[1].pyramid, alone.pyramid))
+    assert not torch.allclose(both[0].match, alone.match, rtol=1e-4, atol=1e-4)  # the views are not mixed up
+    # U-Net pyramid on the 1/8 grid and below (1/8 .. 1/64 of the full view), stems at 1/2 .. 1/8
+    assert [f.shape[-1] for f in both[0].pyramid] == [96 // 8, 96 // 16, 96 // 32, 2]
+    assert [s.shape[-1] for s in both[0].stems] == [48, 24, 12]
+
+
+def test_ivf_shared_backbone_uses_degraded_left_for_correlation():
+    """The correlation volume of IVF small comes from I_L' (batched with I_L and I_R), not from I_L."""
+    model = tiny("ivf").eval()
+    left, right, _ = pair()
+    with torch.no_grad():
+        same = model.cost_volumes(left, right, left_degraded=left)["cor"]
+        darker = model.cost_volumes(left, right, left_degraded=left * 0.5 + 40)["cor"]
+        cat_same = model.cost_volumes(left, right, left_degraded=left)["cat"]
+        cat_darker = model.cost_volumes(left, right, left_degraded=left * 0.5 + 40)["cat"]
+    assert not torch.allclose(same, darker)
+    assert torch.allclose(cat_same, cat_darker, atol=1e-5)
