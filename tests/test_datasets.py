@@ -235,6 +235,21 @@ def test_build_dataset_concatenation_and_weights(tmp_path: Path):
     assert isinstance(single, SyntheticDataset) and len(single) == 4
 
 
+def test_weighted_copies_are_distinct_augmentations(tmp_path: Path):
+    """`name*N`: the N copies of a pair are N augmentation draws, not one sample N times."""
+    io.save_scene(tmp_path / "scenes" / "one", io.Scene(name="one", left=image(21), right=image(22),
+                                                        disp=disparity(23)))
+    aug = Augmentor(AugmentConfig(crop=(32, 48), max_disp=32.0))
+    ds = build_dataset(f"scenes:{tmp_path / 'scenes'}*3", augment=aug)
+    assert len(ds) == 3
+    a, b, c = ds[0], ds[1], ds[2]
+    assert a["name"] == b["name"] == c["name"] == "scenes/one"
+    assert not torch.equal(a["left"], b["left"]) and not torch.equal(b["left"], c["left"])
+    assert torch.equal(ds[1]["left"], b["left"])  # each draw is still deterministic
+    with pytest.raises(IndexError):
+        ds[3]
+
+
 def test_build_dataset_errors(tmp_path: Path):
     with pytest.raises(UserError, match="unknown dataset"):
         build_dataset("flyingchairs:/x")

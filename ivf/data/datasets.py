@@ -94,12 +94,36 @@ class StereoDataset(Dataset):
         return sample
 
     def __getitem__(self, index: int) -> dict:
+        return self.sample(index)
+
+    def sample(self, index: int, draw: int = 0) -> dict:
+        """Augmented tensor sample; `draw` > 0 gives another augmentation of the same pair (repeated entries)."""
         _one_opencv_thread_in_workers()
         sample = self.raw(index)
         if self.augment is not None:
-            rng = np.random.default_rng([self.seed, self.epoch, int(index)])
-            sample = self.augment(sample, rng)
+            key = [self.seed, self.epoch, int(index)] + ([int(draw)] if draw else [])
+            sample = self.augment(sample, np.random.default_rng(key))
         return to_tensor_sample(sample)
+
+
+class Repeated(Dataset):
+    """A dataset listed `times` times (`name*N` weighting): copy c of pair i is its own augmentation draw,
+    so the copies are not identical samples."""
+
+    def __init__(self, dataset: StereoDataset, times: int):
+        self.dataset, self.times = dataset, int(times)
+
+    def __len__(self) -> int:
+        return len(self.dataset) * self.times
+
+    def set_epoch(self, epoch: int) -> None:
+        self.dataset.set_epoch(epoch)
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for a repeated dataset of length {len(self)}")
+        draw, i = divmod(int(index), len(self.dataset))
+        return self.dataset.sample(i, draw)
 
 
 _CV2_CONFIGURED_PID = None
@@ -486,7 +510,7 @@ def build_dataset(spec: str, *, augment: Augmentor | None = None, seed: int = 0,
         name, _, arg = entry.partition(":")
         ds = _one_dataset(name.strip(), arg.strip(), augment, seed + 1000 * k, synthetic_config,
                           synthetic_length, max_disp)
-        parts.extend([ds] * times)
+        parts.append(Repeated(ds, times) if times > 1 else ds)
     return parts[0] if len(parts) == 1 else ConcatDataset(parts)
 
 
