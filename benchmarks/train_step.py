@@ -3,7 +3,9 @@ step timed in the same run as the reference ratio (the host's speed drifts: comp
 
     python benchmarks/train_step.py [--batch 4] [--crop 192 256] [--iters 8] [--precision bf16] [--rounds 3]
 
-Models are stepped round-robin so drift hits every model alike; the median of the rounds is printed.
+Models are stepped round-robin so drift hits every model alike; in each round a model runs one untimed step
+and then the timed one (as in training, where steps follow each other; a step right after another model's
+step pays for cold caches and re-grown allocations). The median of the rounds is printed.
 """
 from __future__ import annotations
 
@@ -64,7 +66,8 @@ def main() -> None:
     times = {k: [] for k in steps}
     for _ in range(args.rounds):
         for k, (step, _) in steps.items():
-            times[k].append(step())
+            step()  # the first step after another model's is slower (caches, allocator): training runs
+            times[k].append(step())  # steps back to back, so the timed one follows a step of the same model
     ref = statistics.median(times[("igev", "full")]) if ("igev", "full") in times else None
     print(f"train step: batch {args.batch}, crop {args.crop[0]}x{args.crop[1]}, iters {args.iters}, "
           f"{args.precision}, {args.threads} threads, median of {args.rounds} rounds")
