@@ -56,7 +56,8 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
         f"| hardware | {meta.get('hardware')} |",
         f"| final training loss (mean of the last {len(rows)} log rows) | {loss:.3f} (training EPE {epe:.2f} px) |",
         f"| seed | {meta.get('seed')} |",
-        f"| inference iterations | trained with {meta.get('iters')}; the tables below use {meta.get('iters')} |",
+        f"| inference iterations | {meta.get('iters')} by default (= training iterations; stored in the file's "
+        "config), as in the tables below |",
         f"| code | commit {meta.get('commit')} |",
         f"| stored | fp16 weights (loaded as fp32) |", "",
         "## EPE / D1 on ../shared/data/stereo (23 real and synthetic scenes, evaluation only)", "",
@@ -94,6 +95,8 @@ def main() -> int:
             continue
         obj = torch.load(src, map_location="cpu", weights_only=True)
         obj["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in obj["state_dict"].items()}
+        # default inference iterations = the training iterations (8), as the app and the cards' tables use
+        obj["config"]["valid_iters"] = int(obj["meta"].get("iters", obj["config"]["valid_iters"]))
         atomic_torch_save(obj, DEST / f"{name}_small.pt")
         params = sum(v.numel() for k, v in obj["state_dict"].items()
                      if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
