@@ -84,14 +84,23 @@ def _bad(tmp_path, pair_dir, case):
         extra = ["--factor", "2"]
     elif case == "bad factor":
         extra = ["--factor", "0.5"]
+    elif case == "missing gt":
+        extra = ["--gt", tmp_path / "gt.pfm"]
     return ["infer", "--left", left, "--right", right, "--out", tmp_path / "o", *extra]
 
 
 @pytest.mark.parametrize("case, message", [
     ("missing", "not found"), ("not an image", "not an image"), ("empty", "empty"),
     ("mismatched views", "same field of view"), ("unknown model", "unknown model"),
-    ("degrading a small view", "already"), ("bad factor", ">= 1")])
-def test_bad_input_exits_2_with_one_line(tmp_path, pair_dir, capsys, case, message):
+    ("degrading a small view", "already"), ("bad factor", ">= 1"), ("missing gt", "not found")])
+def test_bad_input_exits_2_with_one_line(tmp_path, pair_dir, capsys, case, message, monkeypatch):
+    if case != "unknown model":  # the file inputs are checked before any model is built
+        import ivf.commands.infer as infer
+
+        def no_model(args):
+            raise AssertionError("the model was loaded before the bad input was reported")
+
+        monkeypatch.setattr(infer, "_load_model", no_model)
     code, out, err = _run(capsys, *_bad(tmp_path, pair_dir, case))
     assert code == 2
     lines = err.strip().splitlines()

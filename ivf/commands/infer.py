@@ -52,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
     left = io.read_image(args.left, name="left image")
     right = io.read_image(args.right, name="right image")
     right, spec, simulated = _degradation(args, left, right, deg)
+    gt = io.read_disparity(args.gt) if args.gt is not None else None  # read before the model runs: fail fast
     print(f"right view: {right.shape[1]}x{right.shape[0]} for a {left.shape[1]}x{left.shape[0]} left view; "
           f"{'simulated' if simulated else 'inferred'} degradation: {spec.describe()}")
 
@@ -82,8 +83,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         print("no calibration given or found next to the left image: no point cloud written")
 
-    if args.gt is not None:
-        gt = io.read_disparity(args.gt)
+    if gt is not None:
         if gt.shape != disp.shape:
             raise UserError(f"ground truth {args.gt} is {gt.shape[1]}x{gt.shape[0]} but the left image is "
                             f"{disp.shape[1]}x{disp.shape[0]}")
