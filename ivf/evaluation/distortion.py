@@ -124,7 +124,8 @@ def distortion_maps(model: Any, left: np.ndarray, right: np.ndarray, factor: flo
     ideal = cost_volumes(model, left, right)
     if not ideal:
         raise UserError(f"model {getattr(model, 'name', model)!r} returned none of the volumes {VOLUMES}")
-    cases = {"asym": cost_volumes(model, left, small), "degsym": cost_volumes(model, left_matched, small, left_degraded=left_matched)}
+    cases = {"asym": cost_volumes(model, left, small),
+             "degsym": cost_volumes(model, left_matched, small, left_degraded=left_matched)}
     # Networks build their volumes on the padded input grid: keep only the cells over the image.
     divisor = int(getattr(getattr(model, "config", None), "pad_divisor", 1))
     volume_hw = tuple(next(iter(ideal.values())).shape[-2:])

@@ -10,6 +10,7 @@ from __future__ import annotations
 import datetime
 import functools
 import math
+import multiprocessing
 import os
 import platform
 import shutil
@@ -251,6 +252,12 @@ def _default_threads(ctx: DistContext) -> int:
     return max(1, cores // ctx.local_world_size)
 
 
+def _worker_start_method() -> str | None:
+    """forkserver where the platform has it: a worker forked from a process that already ran OpenCV/OpenMP
+    threads can deadlock. Elsewhere (Windows) the platform default, spawn, is already safe."""
+    return "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else None
+
+
 class Trainer:
     """One run of `config` on this process (one rank of a DDP world, or alone). Use `train()`."""
 
@@ -369,8 +376,7 @@ class Trainer:
             num_workers=cfg.workers, collate_fn=collate_samples, pin_memory=ctx.device.type == "cuda",
             persistent_workers=cfg.workers > 0, worker_init_fn=worker_init if cfg.workers > 0 else None,
             prefetch_factor=2 if cfg.workers > 0 else None,
-            # workers must not be forked from a process that already ran OpenCV/OpenMP threads (it can deadlock)
-            multiprocessing_context="forkserver" if cfg.workers > 0 else None,
+            multiprocessing_context=_worker_start_method() if cfg.workers > 0 else None,
             generator=torch.Generator())  # own generator: creating the iterator must not draw from the global RNG
 
     def _meta(self) -> dict[str, Any]:
