@@ -1,6 +1,6 @@
 """Train the shipped small checkpoints by one recipe, round-robin, resumably (DESIGN §6, issue 4).
 
-    .venv/bin/python tools/train_small_models.py --root /work/train_runs [--chunk 250] [--until 10000]
+    .venv/bin/python tools/train_small_models.py --root /work/train_runs [--chunk 250] [--extend ivf:30000]
 
 Every model (ivf, igev, mc; size small) gets the identical recipe: the pre-generated synthetic corpus
 (20,000 pairs at 235x304, seeds 0..19,999, written to ROOT/corpus_235x304 first if it is missing or
@@ -11,19 +11,32 @@ out of the training steps (on-the-fly generation costs about 37 ms of CPU per pa
 The models advance in chunks of `--chunk` steps in turn, so at any moment their step counts differ by at
 most one chunk (a fair comparison whenever the session stops). Each run directory holds the full
 resumable state; rerun the same command to continue.
+
+Once every model has its 10,000 steps (kept as model_step010000.pt for the like-for-like comparison),
+`--extend ivf:30000` trains ivf on: ROOT/ivf_small is copied once to ROOT/ivf_small_long, whose run resumes
+with its OneCycle schedule rebuilt over 30,000 steps (a warm restart at step 10,000: the learning rate
+returns to where a 30,000-step schedule stands there, Adam's moments are kept), milestones kept every
+10,000 steps.
 """
 from __future__ import annotations
 
 import argparse
 import csv
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 CORPUS = ["--count", "20000", "--height", "235", "--width", "304", "--first-seed", "0"]
-RECIPE = ["--size", "small", "--steps", "10000", "--batch", "4", "--crop", "192", "256",
-          "--iters", "8", "--seed", "0", "--ckpt-every", "250", "--keep-at", "10000", "--workers", "1",
-          "--no-progress", "--log-every", "10"]
+STEPS = 10000
+
+
+def recipe(steps: int = STEPS) -> list[str]:
+    """The shared training options; `steps` spans the OneCycle schedule (milestones every 10,000 steps)."""
+    keep = ",".join(str(s) for s in range(STEPS, steps + 1, STEPS))
+    return ["--size", "small", "--steps", str(steps), "--batch", "4", "--crop", "192", "256", "--iters", "8",
+            "--seed", "0", "--ckpt-every", "250", "--keep-at", keep, "--workers", "1", "--no-progress",
+            "--log-every", "10"]
 
 
 def current_step(run: Path) -> int:
@@ -34,34 +47,60 @@ def current_step(run: Path) -> int:
     return int(rows[-1]["step"]) if rows else 0
 
 
+def parse_extend(text: str) -> dict[str, int]:
+    """'ivf:30000,igev:20000' -> {'ivf': 30000, 'igev': 20000} ('' -> {})."""
+    out = {}
+    for item in filter(None, text.split(",")):
+        name, _, steps = item.partition(":")
+        out[name] = int(steps)
+    return out
+
+
+def train_round_robin(runs: dict[str, Path], steps: int, chunk: int, base: list[str]) -> int:
+    """Advance the runs (model -> run dir) in chunks, always the one furthest behind, until all reach `steps`."""
+    while True:
+        done = {m: current_step(run) for m, run in runs.items()}
+        behind = [m for m in runs if done[m] < steps]
+        if not behind:
+            return 0
+        m = min(behind, key=lambda k: done[k])
+        target = min(steps, (done[m] // chunk + 1) * chunk)
+        cmd = base + ["--model", m, "--out", str(runs[m]), "--resume", "--stop-at", str(target)] + recipe(steps)
+        print(f"[train_small_models] {m}: step {done[m]} -> {target} of {steps} ({runs[m].name})", flush=True)
+        if subprocess.run(cmd).returncode != 0:
+            return 1
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", required=True, type=Path, help="folder holding <model>_small run directories")
     ap.add_argument("--models", default="ivf,igev,mc")
     ap.add_argument("--chunk", type=int, default=250)
-    ap.add_argument("--until", type=int, default=10000)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--corpus", type=Path, default=None, help="corpus folder (default ROOT/corpus_235x304)")
+    ap.add_argument("--extend", default="ivf:30000", type=parse_extend, metavar="MODEL:STEPS,...",
+                    help="after the shared 10,000 steps, train these on in <model>_small_long (default ivf:30000; "
+                         "'' for none)")
     args = ap.parse_args()
     corpus = args.corpus or args.root / "corpus_235x304"
     # resumable: finished shards are skipped, so this is quick once the corpus is complete
     gen = [sys.executable, "-m", "ivf.data.corpus", "--out", str(corpus), "--workers", str(args.threads)] + CORPUS
     if subprocess.run(gen).returncode != 0:
         return 1
-    ivf = [sys.executable, "-m", "ivf.cli", "train"]
-    models = args.models.split(",")
-    while True:
-        steps = {m: current_step(args.root / f"{m}_small") for m in models}
-        behind = [m for m in models if steps[m] < args.until]
-        if not behind:
-            return 0
-        m = min(behind, key=lambda k: steps[k])
-        target = min(args.until, (steps[m] // args.chunk + 1) * args.chunk)
-        cmd = ivf + ["--model", m, "--out", str(args.root / f"{m}_small"), "--resume", "--stop-at", str(target),
-                     "--threads", str(args.threads), "--data", f"corpus:{corpus}"] + RECIPE
-        print(f"[train_small_models] {m}: step {steps[m]} -> {target}", flush=True)
-        if subprocess.run(cmd).returncode != 0:
+    base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads), "--data", f"corpus:{corpus}"]
+    runs = {m: args.root / f"{m}_small" for m in args.models.split(",")}
+    if train_round_robin(runs, STEPS, args.chunk, base) != 0:
+        return 1
+    for m, steps in args.extend.items():
+        long = args.root / f"{m}_small_long"
+        if not long.exists():  # copy to a temporary name first, so a half-done copy is never taken for a run
+            tmp = long.with_name(long.name + ".tmp")
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.copytree(runs[m], tmp)
+            tmp.rename(long)
+        if train_round_robin({m: long}, steps, args.chunk, base) != 0:
             return 1
+    return 0
 
 
 if __name__ == "__main__":
