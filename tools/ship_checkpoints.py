@@ -1,7 +1,9 @@
 """Copy the current small-model weights into assets/checkpoints (fp16) with a model card each.
 
     .venv/bin/python tools/ship_checkpoints.py --root /work/train_runs --eval out/eval_small.json \
-        [--models ivf,igev,mc]
+        [--models ivf,igev,mc] [--run ivf=/work/train_runs/ivf_small_long]
+
+Each model's run is ROOT/<model>_small unless --run names another (e.g. ivf's longer run).
 
 The eval JSON is `ivf eval`'s output (DESIGN §7) for the shipped checkpoints on ../shared/data/stereo at
 k = 1, 2, 4, 8 with a grey right view; the card quotes its summary and the command that made it.
@@ -41,6 +43,19 @@ def data_source(spec: str) -> str:
             f"--count {n} --height {cfg['height']} --width {cfg['width']} --first-seed {first}`")
 
 
+def history_text(history: list[dict]) -> str:
+    """The trainer's record of recipe changes made when the run was resumed, in words."""
+    if not history:
+        return "none (one uninterrupted recipe)"
+    parts = []
+    for h in history:
+        what = "; ".join(h["changes"])
+        if any(c.startswith("steps:") for c in h["changes"]):
+            what += " (OneCycle schedule rebuilt over the new length: a warm restart)"
+        parts.append(f"at step {h['step']:,}: {what}")
+    return "; ".join(parts)
+
+
 def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: int) -> str:
     loss = sum(float(r["loss"]) for r in rows) / max(len(rows), 1)
     epe = sum(float(r["epe"]) for r in rows) / max(len(rows), 1)
@@ -54,7 +69,9 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
         "same order, for ivf, igev and mc), IGEV's spatial/photometric augmentation + asymmetric degradation "
         "of the right view (k ~ U(1, 8) bilinear, grey with p = 0.5; no blur/noise/JPEG), defaults of "
         "`ivf.data.augment.AugmentConfig` |",
-        f"| steps | {meta.get('steps')} of a 10,000-step OneCycle schedule ({meta.get('samples_seen')} samples) |",
+        f"| steps | {meta.get('steps')} of a {int(meta.get('schedule_steps', 10000)):,}-step OneCycle schedule "
+        f"({meta.get('samples_seen')} samples) |",
+        f"| recipe changes on resume | {history_text(meta.get('history') or [])} |",
         f"| batch, crop, iterations | {meta.get('batch')}, {meta.get('crop')}, {meta.get('iters')} |",
         f"| optimiser | AdamW lr {meta.get('lr')} (OneCycle, linear), weight decay 1e-5, grad clip 1.0 |",
         f"| precision | {meta.get('precision')} autocast |",
@@ -88,13 +105,16 @@ def main() -> int:
     ap.add_argument("--root", type=Path, required=True)
     ap.add_argument("--eval", type=Path, default=None)
     ap.add_argument("--models", default="ivf,igev,mc")
+    ap.add_argument("--run", action="append", default=[], metavar="MODEL=DIR",
+                    help="take MODEL's weights from DIR instead of ROOT/MODEL_small (repeatable)")
     args = ap.parse_args()
+    runs = dict(r.split("=", 1) for r in args.run)
     from ivf.models.checkpoint import atomic_torch_save
 
     summary = json.loads(args.eval.read_text())["summary"] if args.eval else []
     DEST.mkdir(parents=True, exist_ok=True)
     for name in args.models.split(","):
-        run = args.root / f"{name}_small"
+        run = Path(runs[name]) if name in runs else args.root / f"{name}_small"
         src = run / "model.pt"
         if not src.exists():
             print(f"skip {name}: no {src}", file=sys.stderr)

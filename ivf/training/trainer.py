@@ -279,6 +279,8 @@ class Trainer:
         self.scaler = torch.amp.GradScaler(ctx.device.type, enabled=self.precision == "fp16")
         self.step, self.samples_seen, self.wall_s = 0, 0, 0.0
         self.last_saved_step: int | None = None
+        # recipe changes made on resume: [{"step": S, "changes": ["batch: 4 -> 16", ...]}], kept with the run
+        self.history: list[dict[str, Any]] = []
         self.recent_losses: deque[float] = deque(maxlen=100)
         self._rng_per_rank: list[dict[str, Any]] | None = None
         if prior is None:
@@ -332,6 +334,10 @@ class Trainer:
             self.say("resuming with changes (the continuation is no longer exact): " + "; ".join(changed))
         self.model.load_state_dict(prior["model"])
         self.step, self.samples_seen = int(prior["step"]), int(prior["samples_seen"])
+        self.history = list(prior.get("history", []))
+        schedule = [f"{f}: {a!r} -> {b!r}" for f, a, b in (("steps", old.steps, self.config.steps),) if a != b]
+        if changed or schedule:
+            self.history.append({"step": self.step, "changes": changed + schedule})
         self.wall_s = float(prior.get("wall_s", 0.0))
         if prior.get("last_loss") is not None:
             self.recent_losses.append(float(prior["last_loss"]))
@@ -386,7 +392,7 @@ class Trainer:
             "crop": list(cfg.crop), "iters": cfg.iters, "lr": cfg.lr, "precision": self.precision,
             "seed": cfg.seed, "size": cfg.size, "samples_seen": self.samples_seen, "wall_s": round(self.wall_s, 3),
             "hardware": hardware_string(self.ctx, self.threads), "final_loss": self.last_loss,
-            "commit": git_commit(), "init": cfg.init,
+            "commit": git_commit(), "init": cfg.init, "schedule_steps": cfg.steps, "history": self.history,
             "saved_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         }
 
@@ -408,6 +414,7 @@ class Trainer:
                 "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(),
                 "rng": rng_all, "world_size": self.ctx.world_size, "dataset_len": len(self.components.dataset),
+                "history": self.history,
             })
             self.components.save_model(self.out / MODEL_NAME, self.model, self._meta())
             if self.step in self.config.keep_at:
