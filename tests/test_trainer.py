@@ -319,7 +319,6 @@ def test_resume_with_more_steps_stretches_the_schedule(tmp_path):
     assert trainer.scheduler.get_last_lr() == pytest.approx(reference.get_last_lr())
 
 
-
 def test_recipe_changes_on_resume_are_recorded_with_the_run(tmp_path):
     train(toy_config(tmp_path, steps=6), toy_components(), stop_at=3)
     train(toy_config(tmp_path, steps=6, resume=True), toy_components(), stop_at=4)  # exact: nothing recorded
@@ -329,6 +328,7 @@ def test_recipe_changes_on_resume_are_recorded_with_the_run(tmp_path):
     assert read_state_file(tmp_path / "state.pt")["history"] == expected
     meta = torch.load(tmp_path / "model.pt", weights_only=True)["meta"]
     assert meta["history"] == expected and meta["schedule_steps"] == 8 and meta["steps"] == 8
+
 
 # ----- atomic state files -----
 def test_a_failed_write_leaves_the_previous_state_intact(tmp_path, monkeypatch):

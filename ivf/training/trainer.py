@@ -335,9 +335,10 @@ class Trainer:
         self.model.load_state_dict(prior["model"])
         self.step, self.samples_seen = int(prior["step"]), int(prior["samples_seen"])
         self.history = list(prior.get("history", []))
-        schedule = [f"{f}: {a!r} -> {b!r}" for f, a, b in (("steps", old.steps, self.config.steps),) if a != b]
-        if changed or schedule:
-            self.history.append({"step": self.step, "changes": changed + schedule})
+        if old.steps != self.config.steps:  # an operational field, so not among `changed`, but it reshapes the lr
+            changed = changed + [f"steps: {old.steps!r} -> {self.config.steps!r}"]
+        if changed:
+            self.history.append({"step": self.step, "changes": changed})
         self.wall_s = float(prior.get("wall_s", 0.0))
         if prior.get("last_loss") is not None:
             self.recent_losses.append(float(prior["last_loss"]))
