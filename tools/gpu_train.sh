@@ -27,17 +27,18 @@ cp "$carry/state.pt" "$carry/train_log.csv" "$run/"
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 "$py" -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available())"
 # the run's own recipe, read from its state, except batch, data and device
-read -r model size steps crop_h crop_w iters seed < <("$py" - "$run/state.pt" <<'PY'
+read -r model size steps crop_h crop_w iters seed keep < <("$py" - "$run/state.pt" <<'PY'
 import sys, torch
 c = torch.load(sys.argv[1], map_location="cpu", weights_only=True)["config"]
-print(c["model"], c["size"], c["steps"], c["crop"][0], c["crop"][1], c["iters"], c["seed"])
+keep = ",".join(str(s) for s in c["keep_at"])  # the run's own milestones
+print(c["model"], c["size"], c["steps"], c["crop"][0], c["crop"][1], c["iters"], c["seed"], keep)
 PY
 )
 # SIGINT at the budget: the trainer saves its state at the step it is in and exits cleanly
 status=0
 timeout -s INT -k 60 "$budget" "$py" -m ivf.cli train --model "$model" --size "$size" --resume --out "$run" \
   --data synthetic --steps "$steps" --batch "$batch" --crop "$crop_h" "$crop_w" --iters "$iters" --seed "$seed" \
-  --device "$device" --workers "$workers" --ckpt-every 500 --keep-at 10000,20000,30000 --no-progress \
+  --device "$device" --workers "$workers" --ckpt-every 500 --keep-at "$keep" --no-progress \
   --log-every 10 2>&1 | tee "$OUT/gpu_train.log" || status=$?
 echo "trainer exit status $status (124/130: stopped at the budget)"
 cp "$run/train_log.csv" "$OUT/"
