@@ -11,7 +11,9 @@ import pytest
 import torch
 
 from ivf.data.augment import AugmentConfig, Augmentor
-from ivf.data.corpus import CorpusDataset, main, open_npz_memmap, shard_name, write_corpus
+from ivf import io
+from ivf.data.corpus import CorpusDataset, main, open_npz_memmap, shard_name, write_corpus, write_scenes
+from ivf.data.datasets import open_dataset
 from ivf.data.synthetic import GENERATOR_VERSION, SyntheticConfig, generate
 from ivf.errors import UserError
 
@@ -103,6 +105,29 @@ def test_cli(tmp_path: Path, capsys):
     assert len(CorpusDataset(tmp_path / "c")) == 2
     assert main(["--out", str(tmp_path / "d"), "--count", "0"]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_scene_folders_hold_the_generator_pairs_and_open_for_eval(tmp_path: Path):
+    folders = write_scenes(tmp_path, 3, CFG, first_seed=1_000_000)
+    assert [f.name for f in folders] == ["synth_01000000", "synth_01000001", "synth_01000002"]
+    ref = generate(1_000_001, CFG)
+    scene = io.load_scene(folders[1])
+    np.testing.assert_array_equal(scene.left, ref.left)
+    np.testing.assert_array_equal(scene.right, ref.right)
+    np.testing.assert_array_equal(scene.disp, ref.disp)
+    occ = io.read_image(folders[1] / "occlusion.png", keep_gray=True)
+    np.testing.assert_array_equal(occ.reshape(ref.occlusion.shape) > 127, ref.occlusion)
+    scenes = open_dataset("shared", tmp_path)
+    assert len(scenes) == 3 and scenes[2].disp.shape == (24, 32)
+    # a folder left incomplete is regenerated; complete ones are kept
+    (folders[0] / "disp.npy").unlink()
+    mtime = (folders[2] / "left.png").stat().st_mtime_ns
+    write_scenes(tmp_path, 3, CFG, first_seed=1_000_000)
+    np.testing.assert_array_equal(np.load(folders[0] / "disp.npy"), generate(1_000_000, CFG).disp)
+    assert (folders[2] / "left.png").stat().st_mtime_ns == mtime
+    assert main(["--out", str(tmp_path / "cli"), "--count", "1", "--height", "24", "--width", "32",
+                 "--max-disp", "16", "--first-seed", "7", "--scenes"]) == 0
+    assert (tmp_path / "cli" / "synth_00000007" / "disp.npy").is_file()
 
 
 def test_not_a_corpus(tmp_path: Path):

@@ -11,6 +11,10 @@ stored uncompressed, so each array is a plain region of the file) and reads sing
 shard; the OS page cache keeps hot pairs in RAM.
 
 CLI: python -m ivf.data.corpus --out DIR --count N --height H --width W --workers W
+
+`--scenes` writes the pairs instead as scene folders in the shared layout (left.png, right.png, disp.npy), a
+held-out synthetic set for `ivf eval --data DIR`: choose a first seed outside the training corpus's range.
+Unlike the real scenes, it may be used to choose checkpoints and inference settings.
 """
 from __future__ import annotations
 
@@ -20,6 +24,7 @@ import json
 import multiprocessing
 import os
 from pathlib import Path
+import shutil
 import struct
 import sys
 import time
@@ -84,6 +89,35 @@ def write_corpus(out: str | Path, count: int, config: SyntheticConfig = Syntheti
         print(f"corpus: {pairs} pairs in {secs:.1f} s ({pairs / max(secs, 1e-9):.1f} pairs/s) → {root}",
               file=sys.stderr)
     return root / MANIFEST
+
+
+def write_scenes(out: str | Path, count: int, config: SyntheticConfig = SyntheticConfig(), *,
+                 first_seed: int = 0) -> list[Path]:
+    """Write pairs with seeds first_seed .. first_seed+count-1 as `out/synth_<seed>/` scene folders.
+
+    disp.npy is the left-view GT everywhere (occluded pixels included, as MiddEval3's GT); occlusion.png marks
+    the left pixels not visible in the right view. A folder already holding all three files is kept (resumable).
+    """
+    if count < 1 or first_seed < 0:
+        raise UserError("count must be >= 1 and the first seed >= 0")
+    from ivf import io  # OpenCV image writing; kept out of the worker-process import path above
+
+    root = Path(out).expanduser()
+    folders = []
+    for seed in range(first_seed, first_seed + count):
+        d = root / f"synth_{seed:08d}"
+        if not all((d / f).is_file() for f in ("left.png", "right.png", "disp.npy")):
+            pair = generate(seed, config)
+            tmp = d.with_name(f".{d.name}.tmp-{os.getpid()}")
+            io.save_scene(tmp, io.Scene(name=d.name, left=pair.left, right=pair.right, disp=pair.disp))
+            io.write_image(tmp / "occlusion.png", pair.occlusion.astype(np.uint8) * 255)
+            if d.exists():
+                shutil.rmtree(d)  # left incomplete by an older writer
+            os.replace(tmp, d)  # a scene folder appears complete or not at all
+        folders.append(d)
+    _write_json(root / "synthetic_scenes.json", {"generator_version": GENERATOR_VERSION, "config": asdict(config),
+                                                "first_seed": int(first_seed), "count": int(count)})
+    return folders
 
 
 def _report_loop(results, n_todo: int, n_total: int, progress: bool, started: float) -> None:
@@ -228,9 +262,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=1, help="processes (one core each)")
     parser.add_argument("--shard-size", type=int, default=256, help="pairs per shard file")
     parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--scenes", action="store_true",
+                        help="write scene folders (shared layout) for `ivf eval` instead of training shards")
     args = parser.parse_args(argv)
     try:
         config = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
+        if args.scenes:
+            folders = write_scenes(args.out, args.count, config, first_seed=args.first_seed)
+            print(f"corpus: {len(folders)} scene folders in {args.out}", file=sys.stderr)
+            return 0
         write_corpus(args.out, args.count, config, workers=args.workers, shard_size=args.shard_size,
                      first_seed=args.first_seed)
     except UserError as exc:
