@@ -1,12 +1,14 @@
 """Copy the current small-model weights into assets/checkpoints (fp16) with a model card each.
 
     .venv/bin/python tools/ship_checkpoints.py --root /work/train_runs --eval out/eval_small.json \
-        [--models ivf,igev,mc] [--run ivf=/work/train_runs/ivf_small_long]
+        [--synth-eval out/eval_synthval.json] [--models ivf,igev,mc] [--run ivf=/work/train_runs/ivf_small_long]
 
 Each model's run is ROOT/<model>_small unless --run names another (e.g. ivf's longer run).
 
 The eval JSON is `ivf eval`'s output (DESIGN §7) for the shipped checkpoints on ../shared/data/stereo at
-k = 1, 2, 4, 8 with a grey right view; the card quotes its summary and the command that made it.
+k = 1, 2, 4, 8 with a grey right view; the card quotes its summary and the command that made it. The
+optional --synth-eval JSON is the same command on held-out synthetic scenes (SYNTH_CMD): the training
+distribution with seeds the corpus never used, which separates learning from the synthetic-to-real gap.
 Weights are stored in fp16 (halving the size); `ivf.models.load` casts them back to fp32.
 """
 from __future__ import annotations
@@ -23,6 +25,9 @@ ROOT = Path(__file__).resolve().parents[1]
 DEST = ROOT / "assets" / "checkpoints"
 EVAL_CMD = ("ivf eval --data ../shared/data/stereo --models ivf,igev,mc,mc+a,sgbm --factors 1,2,4,6,8 --color gray --iters 8 "
             "--json out/eval_small.json")
+SYNTH_SCENES = "python -m ivf.data.corpus --scenes --out SYNTH --count 48 --height 235 --width 304 --first-seed 1000000"
+SYNTH_CMD = ("ivf eval --data SYNTH --models ivf,igev,mc,mc+a,sgbm --factors 1,4 --color gray --iters 8 "
+             "--json out/eval_synthval.json")
 
 
 def last_rows(log: Path, n: int = 20) -> list[dict]:
@@ -56,7 +61,8 @@ def history_text(history: list[dict]) -> str:
     return "; ".join(parts)
 
 
-def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: int) -> str:
+def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: int,
+         synth: list[dict] | None = None) -> str:
     loss = sum(float(r["loss"]) for r in rows) / max(len(rows), 1)
     epe = sum(float(r["epe"]) for r in rows) / max(len(rows), 1)
     lines = [
@@ -85,7 +91,20 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
         f"| stored | fp16 weights (loaded as fp32) |", "",
         "## EPE / D1 on ../shared/data/stereo (23 real and synthetic scenes, evaluation only)", "",
         f"Right view downsampled by k (bilinear) and grey; mean over scenes. Command: `{EVAL_CMD}`", "",
+        *table(name, summary), "",
     ]
+    if synth:
+        lines += ["## EPE / D1 on 48 held-out synthetic scenes (training distribution, unseen seeds)", "",
+                  f"Scenes made by `{SYNTH_SCENES}` (seeds the training corpus never used); then `{SYNTH_CMD}`.",
+                  "", *table(name, synth), "",
+                  "SGBM's automatic search range is W/4 = 80 px on these 304-px-wide pairs while their disparities "
+                  "reach 192 px, so its row here is not a like-for-like comparison.", ""]
+    return "\n".join(lines)
+
+
+def table(name: str, summary: list[dict]) -> list[str]:
+    """Markdown rows `model | k=… |` (EPE / D1) for `name` and SGBM from an `ivf eval` summary."""
+    lines = []
     rows_m = [s for s in summary if s["model"] in (name, "sgbm")]
     factors = sorted({s["factor"] for s in rows_m})
     lines.append("| model | " + " | ".join(f"k={f:g}" for f in factors) + " |")
@@ -96,14 +115,14 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
             s = next((s for s in rows_m if s["model"] == m and s["factor"] == f), None)
             cells.append("-" if s is None or s["epe"] is None else f"{s['epe']:.2f} / {s['d1']:.1f}")
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
-    lines.append("")
-    return "\n".join(lines)
+    return lines
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", type=Path, required=True)
     ap.add_argument("--eval", type=Path, default=None)
+    ap.add_argument("--synth-eval", type=Path, default=None, help="ivf eval JSON on the held-out synthetic scenes")
     ap.add_argument("--models", default="ivf,igev,mc")
     ap.add_argument("--run", action="append", default=[], metavar="MODEL=DIR",
                     help="take MODEL's weights from DIR instead of ROOT/MODEL_small (repeatable)")
@@ -112,6 +131,7 @@ def main() -> int:
     from ivf.models.checkpoint import atomic_torch_save
 
     summary = json.loads(args.eval.read_text())["summary"] if args.eval else []
+    synth = json.loads(args.synth_eval.read_text())["summary"] if args.synth_eval else None
     DEST.mkdir(parents=True, exist_ok=True)
     for name in args.models.split(","):
         run = Path(runs[name]) if name in runs else args.root / f"{name}_small"
@@ -127,7 +147,7 @@ def main() -> int:
         params = sum(v.numel() for k, v in obj["state_dict"].items()
                      if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
         (DEST / f"{name}_small.md").write_text(card(name, obj["meta"], last_rows(run / "train_log.csv"),
-                                                    summary, params))
+                                                    summary, params, synth))
         print(f"shipped {name}: step {obj['meta'].get('steps')} -> {DEST / (name + '_small.pt')}")
     return 0
 
