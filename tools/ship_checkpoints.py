@@ -21,13 +21,15 @@ from pathlib import Path
 
 import torch
 
+from train_small_models import SYNTH, SYNTH_EVAL  # same folder (tools/)
+
 ROOT = Path(__file__).resolve().parents[1]
 DEST = ROOT / "assets" / "checkpoints"
 EVAL_CMD = ("ivf eval --data ../shared/data/stereo --models ivf,igev,mc,mc+a,sgbm --factors 1,2,4,6,8 --color gray --iters 8 "
             "--json out/eval_small.json")
-SYNTH_SCENES = "python -m ivf.data.corpus --scenes --out SYNTH --count 48 --height 235 --width 304 --first-seed 1000000"
-SYNTH_CMD = ("ivf eval --data SYNTH --models ivf,igev,mc,mc+a,sgbm --factors 1,4 --color gray --iters 8 "
-             "--json out/eval_synthval.json")
+SYNTH_SCENES = "python -m ivf.data.corpus --out SYNTH " + " ".join(SYNTH)
+SYNTH_CMD = ("ivf eval --data SYNTH --models ivf,igev,mc,mc+a,sgbm " + " ".join(SYNTH_EVAL[:-1]) +
+             " --json out/eval_synthval.json")
 
 
 def last_rows(log: Path, n: int = 20) -> list[dict]:

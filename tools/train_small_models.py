@@ -17,6 +17,11 @@ Once every model has its 10,000 steps (kept as model_step010000.pt for the like-
 with its OneCycle schedule rebuilt over 30,000 steps (a warm restart at step 10,000: the learning rate
 returns to where a 30,000-step schedule stands there, Adam's moments are kept), milestones kept every
 10,000 steps.
+
+Every 10,000-step milestone is also evaluated (between chunks, never beside a trainer) on 48 held-out
+synthetic scenes, ROOT/synthval_235x304 (written first if missing; seeds 1,000,000.., which the corpus never
+uses): RUN/synthval_stepNNNNNN.json. That, not the real evaluation scenes, decides whether the long run's
+weights replace the shipped 10,000-step ivf_small (README, "Networks on the shared scenes").
 """
 from __future__ import annotations
 
@@ -29,6 +34,9 @@ from pathlib import Path
 
 CORPUS = ["--count", "20000", "--height", "235", "--width", "304", "--first-seed", "0"]
 STEPS = 10000
+# held-out synthetic scenes (seeds the corpus never uses) on which every 10,000-step milestone is evaluated
+SYNTH = ["--scenes", "--count", "48", "--height", "235", "--width", "304", "--first-seed", "1000000"]
+SYNTH_EVAL = ["--factors", "1,4", "--color", "gray", "--iters", "8", "--no-progress"]
 
 
 def recipe(steps: int = STEPS) -> list[str]:
@@ -56,8 +64,26 @@ def parse_extend(text: str) -> dict[str, int]:
     return out
 
 
-def train_round_robin(runs: dict[str, Path], steps: int, chunk: int, base: list[str]) -> int:
-    """Advance the runs (model -> run dir) in chunks, always the one furthest behind, until all reach `steps`."""
+def evaluate_milestone(model: str, run: Path, step: int, synth: Path, threads: int) -> None:
+    """`ivf eval` of the run's weights at `step` on the held-out synthetic scenes -> RUN/synthval_stepNNNNNN.json.
+
+    Run between training chunks, so it never shares the cores with a trainer; a failure is reported, not fatal.
+    """
+    out = run / f"synthval_step{step:06d}.json"
+    if out.exists():
+        return
+    cmd = [sys.executable, "-m", "ivf.cli", "eval", "--data", str(synth), "--models", model, "--checkpoint",
+           f"{model}={run / 'model.pt'}", "--threads", str(threads), "--json", str(out)] + SYNTH_EVAL
+    if subprocess.run(cmd).returncode != 0:
+        print(f"[train_small_models] warning: held-out evaluation of {run.name} at step {step} failed", flush=True)
+
+
+def train_round_robin(runs: dict[str, Path], steps: int, chunk: int, base: list[str],
+                      synth: Path | None = None, threads: int = 2) -> int:
+    """Advance the runs (model -> run dir) in chunks, always the one furthest behind, until all reach `steps`.
+
+    With `synth`, each run is evaluated on those held-out scenes whenever a chunk ends on a 10,000-step milestone.
+    """
     while True:
         done = {m: current_step(run) for m, run in runs.items()}
         behind = [m for m in runs if done[m] < steps]
@@ -69,6 +95,8 @@ def train_round_robin(runs: dict[str, Path], steps: int, chunk: int, base: list[
         print(f"[train_small_models] {m}: step {done[m]} -> {target} of {steps} ({runs[m].name})", flush=True)
         if subprocess.run(cmd).returncode != 0:
             return 1
+        if synth is not None and target % STEPS == 0:
+            evaluate_milestone(m, runs[m], target, synth, threads)
 
 
 def main() -> int:
@@ -87,9 +115,12 @@ def main() -> int:
     gen = [sys.executable, "-m", "ivf.data.corpus", "--out", str(corpus), "--workers", str(args.threads)] + CORPUS
     if subprocess.run(gen).returncode != 0:
         return 1
+    synth = args.root / "synthval_235x304"
+    if subprocess.run([sys.executable, "-m", "ivf.data.corpus", "--out", str(synth)] + SYNTH).returncode != 0:
+        return 1
     base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads), "--data", f"corpus:{corpus}"]
     runs = {m: args.root / f"{m}_small" for m in args.models.split(",")}
-    if train_round_robin(runs, STEPS, args.chunk, base) != 0:
+    if train_round_robin(runs, STEPS, args.chunk, base, synth, args.threads) != 0:
         return 1
     for m, steps in args.extend.items():
         long = args.root / f"{m}_small_long"
@@ -98,7 +129,7 @@ def main() -> int:
             shutil.rmtree(tmp, ignore_errors=True)
             shutil.copytree(runs[m], tmp)
             tmp.rename(long)
-        if train_round_robin({m: long}, steps, args.chunk, base) != 0:
+        if train_round_robin({m: long}, steps, args.chunk, base, synth, args.threads) != 0:
             return 1
     return 0
 
