@@ -125,6 +125,8 @@ def test_scene_folders_hold_the_generator_pairs_and_open_for_eval(tmp_path: Path
     write_scenes(tmp_path, 3, CFG, first_seed=1_000_000)
     np.testing.assert_array_equal(np.load(folders[0] / "disp.npy"), generate(1_000_000, CFG).disp)
     assert (folders[2] / "left.png").stat().st_mtime_ns == mtime
+    with pytest.raises(UserError, match="another generator version or config"):
+        write_scenes(tmp_path, 3, SyntheticConfig(height=24, width=32, max_disp=12.0), first_seed=1_000_000)
     assert main(["--out", str(tmp_path / "cli"), "--count", "1", "--height", "24", "--width", "32",
                  "--max-disp", "16", "--first-seed", "7", "--scenes"]) == 0
     assert (tmp_path / "cli" / "synth_00000007" / "disp.npy").is_file()

@@ -103,6 +103,13 @@ def write_scenes(out: str | Path, count: int, config: SyntheticConfig = Syntheti
     from ivf import io  # OpenCV image writing; kept out of the worker-process import path above
 
     root = Path(out).expanduser()
+    record = {"generator_version": GENERATOR_VERSION, "config": json.loads(json.dumps(asdict(config)))}
+    old = root / "synthetic_scenes.json"
+    if old.is_file():
+        prev = json.loads(old.read_text())
+        if any(prev.get(k) != v for k, v in record.items()):
+            raise UserError(f"{root} holds synthetic scenes made with another generator version or config; "
+                            f"choose another --out")
     folders = []
     for seed in range(first_seed, first_seed + count):
         d = root / f"synth_{seed:08d}"
@@ -115,8 +122,7 @@ def write_scenes(out: str | Path, count: int, config: SyntheticConfig = Syntheti
                 shutil.rmtree(d)  # left incomplete by an older writer
             os.replace(tmp, d)  # a scene folder appears complete or not at all
         folders.append(d)
-    _write_json(root / "synthetic_scenes.json", {"generator_version": GENERATOR_VERSION, "config": asdict(config),
-                                                "first_seed": int(first_seed), "count": int(count)})
+    _write_json(old, {**record, "first_seed": int(first_seed), "count": int(count)})
     return folders
 
 
