@@ -28,7 +28,7 @@ DEST = ROOT / "assets" / "checkpoints"
 EVAL_CMD = ("ivf eval --data ../shared/data/stereo --models ivf,igev,mc,mc+a,sgbm --factors 1,2,4,6,8 --color gray --iters 8 "
             "--json out/eval_small.json")
 SYNTH_SCENES = "python -m ivf.data.corpus --out SYNTH " + " ".join(SYNTH)
-SYNTH_CMD = ("ivf eval --data SYNTH --models ivf,igev,mc,mc+a,sgbm " + " ".join(SYNTH_EVAL[:-1]) +
+SYNTH_CMD = ("ivf eval --data SYNTH --models ivf,igev,mc,mc+a,sgbm " + " ".join(SYNTH_EVAL) +
              " --json out/eval_synthval.json")
 
 

@@ -36,7 +36,7 @@ CORPUS = ["--count", "20000", "--height", "235", "--width", "304", "--first-seed
 STEPS = 10000
 # held-out synthetic scenes (seeds the corpus never uses) on which every 10,000-step milestone is evaluated
 SYNTH = ["--scenes", "--count", "48", "--height", "235", "--width", "304", "--first-seed", "1000000"]
-SYNTH_EVAL = ["--factors", "1,4", "--color", "gray", "--iters", "8", "--no-progress"]
+SYNTH_EVAL = ["--factors", "1,4", "--color", "gray", "--iters", "8"]
 
 
 def recipe(steps: int = STEPS) -> list[str]:
@@ -73,7 +73,7 @@ def evaluate_milestone(model: str, run: Path, step: int, synth: Path, threads: i
     if out.exists():
         return
     cmd = [sys.executable, "-m", "ivf.cli", "eval", "--data", str(synth), "--models", model, "--checkpoint",
-           f"{model}={run / 'model.pt'}", "--threads", str(threads), "--json", str(out)] + SYNTH_EVAL
+           f"{model}={run / 'model.pt'}", "--threads", str(threads), "--json", str(out), "--no-progress"] + SYNTH_EVAL
     if subprocess.run(cmd).returncode != 0:
         print(f"[train_small_models] warning: held-out evaluation of {run.name} at step {step} failed", flush=True)
 

@@ -32,6 +32,7 @@ import zipfile
 
 import numpy as np
 
+from ivf import io
 from ivf.data.synthetic import GENERATOR_VERSION, SyntheticConfig, generate
 from ivf.errors import UserError
 
@@ -100,16 +101,12 @@ def write_scenes(out: str | Path, count: int, config: SyntheticConfig = Syntheti
     """
     if count < 1 or first_seed < 0:
         raise UserError("count must be >= 1 and the first seed >= 0")
-    from ivf import io  # OpenCV image writing; kept out of the worker-process import path above
-
     root = Path(out).expanduser()
-    record = {"generator_version": GENERATOR_VERSION, "config": json.loads(json.dumps(asdict(config)))}
+    record = {"generator_version": GENERATOR_VERSION, "config": asdict(config)}
     old = root / "synthetic_scenes.json"
-    if old.is_file():
-        prev = json.loads(old.read_text())
-        if any(prev.get(k) != v for k, v in record.items()):
-            raise UserError(f"{root} holds synthetic scenes made with another generator version or config; "
-                            f"choose another --out")
+    if old.is_file() and changed_keys(json.loads(old.read_text()), record, record):
+        raise UserError(f"{root} holds synthetic scenes made with another generator version or config; "
+                        f"choose another --out")
     folders = []
     for seed in range(first_seed, first_seed + count):
         d = root / f"synth_{seed:08d}"
@@ -176,12 +173,16 @@ def _check_compatible(root: Path, manifest: dict) -> None:
             raise UserError(f"{root} has shards but no {MANIFEST}: use an empty folder")
         return
     old = read_manifest(root)
-    keys = ("generator_version", "config", "first_seed", "count", "shard_size")
-    new = json.loads(json.dumps(manifest))  # tuples → lists, as stored
-    diff = [k for k in keys if old.get(k) != new[k]]
+    diff = changed_keys(old, manifest, ("generator_version", "config", "first_seed", "count", "shard_size"))
     if diff:
         raise UserError(f"{root} holds a corpus made with different {', '.join(diff)}; resume with the same "
                         f"arguments or choose another --out")
+
+
+def changed_keys(stored: dict, new: dict, keys) -> list[str]:
+    """The `keys` whose value in the stored JSON record differs from `new`'s (compared as JSON: tuples = lists)."""
+    new = json.loads(json.dumps({k: new[k] for k in keys}))
+    return [k for k in keys if stored.get(k) != new[k]]
 
 
 def _shard_ok(path: Path, count: int) -> bool:
