@@ -1,9 +1,12 @@
 """Copy the current small-model weights into assets/checkpoints (fp16) with a model card each.
 
     .venv/bin/python tools/ship_checkpoints.py --root /work/train_runs --eval out/eval_small.json \
-        [--synth-eval out/eval_synthval.json] [--models ivf,igev,mc] [--run ivf=/work/train_runs/ivf_small_long]
+        [--synth-eval out/eval_synthval.json] [--models ivf,igev,mc] [--run ivf=/work/train_runs/ivf_small_long] \
+        [--step 20000]
 
-Each model's run is ROOT/<model>_small unless --run names another (e.g. ivf's longer run).
+Each model's run is ROOT/<model>_small unless --run names another (e.g. ivf's longer run). The weights are the
+run's latest model.pt, or with --step N the milestone copy model_stepNNNNNN.pt that the trainer kept (the run
+may have trained on since; the card then quotes only the log rows up to step N).
 
 The eval JSON is `ivf eval`'s output (DESIGN §7) for the shipped checkpoints on ../shared/data/stereo at
 k = 1, 2, 4, 8 with a grey right view; the card quotes its summary and the command that made it. The
@@ -32,8 +35,11 @@ SYNTH_CMD = ("ivf eval --data SYNTH --models ivf,igev,mc,mc+a,sgbm " + " ".join(
              " --json out/eval_synthval.json")
 
 
-def last_rows(log: Path, n: int = 20) -> list[dict]:
+def last_rows(log: Path, n: int = 20, upto: int | None = None) -> list[dict]:
+    """The last n rows of a train_log.csv, or the last n at or before step `upto`."""
     rows = list(csv.DictReader(log.open())) if log.exists() else []
+    if upto is not None:
+        rows = [r for r in rows if int(r["step"]) <= upto]
     return rows[-n:]
 
 
@@ -128,6 +134,8 @@ def main() -> int:
     ap.add_argument("--models", default="ivf,igev,mc")
     ap.add_argument("--run", action="append", default=[], metavar="MODEL=DIR",
                     help="take MODEL's weights from DIR instead of ROOT/MODEL_small (repeatable)")
+    ap.add_argument("--step", type=int, default=None,
+                    help="ship the milestone weights model_stepNNNNNN.pt kept at this step instead of model.pt")
     args = ap.parse_args()
     runs = dict(r.split("=", 1) for r in args.run)
     from ivf.models.checkpoint import atomic_torch_save
@@ -137,7 +145,7 @@ def main() -> int:
     DEST.mkdir(parents=True, exist_ok=True)
     for name in args.models.split(","):
         run = Path(runs[name]) if name in runs else args.root / f"{name}_small"
-        src = run / "model.pt"
+        src = run / ("model.pt" if args.step is None else f"model_step{args.step:06d}.pt")
         if not src.exists():
             print(f"skip {name}: no {src}", file=sys.stderr)
             continue
@@ -148,7 +156,7 @@ def main() -> int:
         atomic_torch_save(obj, DEST / f"{name}_small.pt")
         params = sum(v.numel() for k, v in obj["state_dict"].items()
                      if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
-        (DEST / f"{name}_small.md").write_text(card(name, obj["meta"], last_rows(run / "train_log.csv"),
+        (DEST / f"{name}_small.md").write_text(card(name, obj["meta"], last_rows(run / "train_log.csv", upto=args.step),
                                                     summary, params, synth))
         print(f"shipped {name}: step {obj['meta'].get('steps')} -> {DEST / (name + '_small.pt')}")
     return 0
