@@ -64,25 +64,29 @@ def parse_extend(text: str) -> dict[str, int]:
     return out
 
 
-def evaluate_milestone(model: str, run: Path, step: int, synth: Path, threads: int) -> None:
-    """`ivf eval` of the run's weights at `step` on the held-out synthetic scenes -> RUN/synthval_stepNNNNNN.json.
+def evaluate_milestones(model: str, run: Path, synth: Path, threads: int) -> None:
+    """`ivf eval` on the held-out synthetic scenes of every milestone the trainer kept (RUN/model_stepNNNNNN.pt)
+    that has no RUN/synthval_stepNNNNNN.json yet.
 
-    Run between training chunks, so it never shares the cores with a trainer; a failure is reported, not fatal.
+    Run between training chunks, so it never shares the cores with a trainer; a milestone missed because the
+    driver was stopped after its chunk is caught up on the next call; a failure is reported, not fatal.
     """
-    out = run / f"synthval_step{step:06d}.json"
-    if out.exists():
-        return
-    cmd = [sys.executable, "-m", "ivf.cli", "eval", "--data", str(synth), "--models", model, "--checkpoint",
-           f"{model}={run / 'model.pt'}", "--threads", str(threads), "--json", str(out), "--no-progress"] + SYNTH_EVAL
-    if subprocess.run(cmd).returncode != 0:
-        print(f"[train_small_models] warning: held-out evaluation of {run.name} at step {step} failed", flush=True)
+    for ckpt in sorted(run.glob("model_step*.pt")):
+        step = int(ckpt.stem[len("model_step"):])
+        out = run / f"synthval_step{step:06d}.json"
+        if out.exists():
+            continue
+        cmd = [sys.executable, "-m", "ivf.cli", "eval", "--data", str(synth), "--models", model, "--checkpoint",
+               f"{model}={ckpt}", "--threads", str(threads), "--json", str(out), "--no-progress"] + SYNTH_EVAL
+        if subprocess.run(cmd).returncode != 0:
+            print(f"[train_small_models] warning: held-out evaluation of {run.name} at step {step} failed", flush=True)
 
 
 def train_round_robin(runs: dict[str, Path], steps: int, chunk: int, base: list[str],
                       synth: Path | None = None, threads: int = 2) -> int:
     """Advance the runs (model -> run dir) in chunks, always the one furthest behind, until all reach `steps`.
 
-    With `synth`, each run is evaluated on those held-out scenes whenever a chunk ends on a 10,000-step milestone.
+    With `synth`, each run's kept milestones are evaluated on those held-out scenes after every chunk.
     """
     while True:
         done = {m: current_step(run) for m, run in runs.items()}
@@ -95,8 +99,8 @@ def train_round_robin(runs: dict[str, Path], steps: int, chunk: int, base: list[
         print(f"[train_small_models] {m}: step {done[m]} -> {target} of {steps} ({runs[m].name})", flush=True)
         if subprocess.run(cmd).returncode != 0:
             return 1
-        if synth is not None and target % STEPS == 0:
-            evaluate_milestone(m, runs[m], target, synth, threads)
+        if synth is not None:
+            evaluate_milestones(m, runs[m], synth, threads)
 
 
 def main() -> int:
