@@ -5,11 +5,11 @@
 Five runs, one recipe, the same data in the same order: `ivf`, `igev`, `mc`, `mc+a` (MC-Stereo trained on its
 own inputs I_L', I_R up) and `igev_sym` (IGEV trained without the right-view degradation: the paper's
 protocol for its baselines). What the recipe ablation (tools/recipe_ablation.py, README "Recipe ablations")
-chose on held-out synthetic scenes only is in RECIPE / RUNS below: at 1,000 steps BatchNorm frozen at identity
-beat trained BatchNorm (mean held-out EPE 7.72 vs 7.95 px), so it stays frozen as in tools/train_small_models.py;
-IVF small's own ConvNeXt-atto correlation extractor lowered the mean by 0.05 px (7.90 vs 7.95) and joins; the
-realistic half of the data did not (8.10). The margins are small and the runs short: rerun the ablation longer
-before spending the CPU hours this driver needs.
+chose on held-out synthetic scenes only is in RECIPE / RUNS below. Round 2 (2,000 steps, README "Recipe
+ablations"): BatchNorm frozen at identity beat trained BatchNorm (mean held-out EPE 6.90 vs 7.21 px), so it
+stays frozen as in tools/train_small_models.py; a peak learning rate of 4e-4 beat 2e-4 (6.36 vs 6.90 px); IVF
+small keeps its own ConvNeXt-atto correlation extractor (round 1: 7.90 vs 7.95 px with the shared trunk); the
+realistic half of the data did not help (round 1: 8.10 px) and stays out.
 
 Every milestone (MILESTONE steps) is evaluated between chunks on both held-out synthetic sets (plain and
 `--style real`) into RUN/synthval_<set>_stepNNNNNN.json: the learning curve, and the only input for choosing
@@ -25,7 +25,7 @@ from pathlib import Path
 from recipe_ablation import REAL_CORPUS, REAL_SYNTH
 from train_small_models import CORPUS, SYNTH, evaluate_milestones, train_round_robin
 
-MILESTONE = 5000
+MILESTONE = 2000  # 15 points of the learning curve over 30,000 steps
 # the ablation's choice (README "Recipe ablations"): options every run shares, and each run's own
 RECIPE = ["--batchnorm", "frozen", "--lr", "4e-4"]  # round 2: lr 4e-4 6.36 vs 6.90 px; BN trained 7.21
 RUNS = {
