@@ -224,9 +224,30 @@ def _stream_model(session, state: RunState, prep: Prepared, pub: Publisher, page
                               stage="model_done", model=name)
 
 
+def _shown_again(session: Session, state: RunState, probe_xy: tuple[int, int], t0: float) -> RunUpdate:
+    """The final update of an earlier run with the same pair and settings: its gallery, table, files and
+    recording as they are, its rows marked cached, the probe at this request's pixel."""
+    from dataclasses import replace
+
+    from app.probe import probe_state
+
+    final = state.final
+    probe = final.probe
+    if probe is None or (probe.x, probe.y) != tuple(probe_xy):
+        probe = probe_state(state, *probe_xy, viewer_url=session.viewer_url)
+    if session.viser is not None:
+        session.viser.show_again(state.run_id)
+    status = (f"done in {time.perf_counter() - t0:.2f} s · run {state.run_id} (the same pair and settings as "
+              "this earlier run: its results are shown again, nothing was recomputed)")
+    return replace(final, status=status, gallery_changed=True, probe=probe, elapsed_s=time.perf_counter() - t0,
+                   metrics=[{**row, "cached": "yes"} for row in final.metrics])
+
+
 def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[RunUpdate]:
     """Run the selected models on the pair: SGBM first, then each network's iterations, every result published
     once to the page, Rerun, viser and the files; cached (pair, degradation, model, iterations) results replay.
+    The same pair and settings as a kept finished run (the probe pixel aside) give that run's final update
+    again at once, without waiting in the queue.
 
     While other runs hold the server, yields "waiting" updates with the queue place. The last update has
     done=True, the metrics table, the download files and the probe at settings.probe (default: the centre).
@@ -237,13 +258,17 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
     if settings.probe is not None and not (0 <= settings.probe[0] < w and 0 <= settings.probe[1] < h):
         raise UserError(f"probe pixel {settings.probe} is outside the {w}x{h} left image")
     t0 = time.perf_counter()
+    probe_xy = settings.probe or (w // 2, h // 2)
+    earlier = session.finished_run(pair, settings)
+    if earlier is not None:  # the same inputs and settings: show that run again (no queue, nothing recomputed)
+        yield _shown_again(session, earlier, probe_xy, t0)
+        return
     for ahead in session.wait_heavy():
         yield RunUpdate(status=f"waiting: {ahead} run(s) ahead of this one", run_id="", stage="queued",
                         elapsed_s=time.perf_counter() - t0)
     try:
         prep = prepare(pair, settings)
         state = session.new_run(pair, settings, prep.right_given, prep.spec)
-        probe_xy = settings.probe or (w // 2, h // 2)
         page = PageSink(state, prep)
         with RerunSink(state, prep, session.viewer_url, probe_xy) as rerun_sink:
             pub = Publisher(state, prep, page, rerun_sink, ViserSink(session.viser, state, prep), FileSink(state))
@@ -264,8 +289,10 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
                             page.warnings.append(warning)
             probe = probe_state(state, *probe_xy, log=rerun_sink.log)
         page.files.append(str(state.rrd_path))
-        yield page.update(f"done in {time.perf_counter() - t0:.1f} s · run {state.run_id}", t0, stage="done",
-                          done=True, probe=probe)
+        final = page.update(f"done in {time.perf_counter() - t0:.1f} s · run {state.run_id}", t0, stage="done",
+                            done=True, probe=probe)
+        session.finish_run(state, final)
+        yield final
     finally:
         session.release_heavy()
         trim_memory()

@@ -157,6 +157,7 @@ class RunState:
     results: dict[str, ModelResult] = field(default_factory=dict)
     out_dir: Path | None = None
     rrd_path: Path | None = None
+    final: Any = None  # the run's last app.sinks.RunUpdate, once it is done (what a reuse shows again)
 
 
 def limit_malloc_arenas(arenas: int = 2) -> bool:
@@ -217,6 +218,7 @@ class Session:
         self._model_lock = threading.Lock()
         self._key_locks: dict[tuple, threading.Lock] = {}
         self._runs: OrderedDict[str, RunState] = OrderedDict()
+        self._finished: dict[tuple, str] = {}  # run_key -> run_id of the finished run with those inputs
         self.forward_calls = 0  # counts real model runs (tests check the cache with it)
 
     # -- one heavy run at a time
@@ -320,6 +322,7 @@ class Session:
         else:
             self.checkpoints[name] = Path(path)
         self.cache.clear()
+        self._finished.clear()
 
     def cache_key(self, pair: Pair, spec: Degradation, model: str, settings: RunSettings) -> tuple:
         iters = 0 if model == "sgbm" else int(settings.iters)
@@ -348,6 +351,29 @@ class Session:
             _, old = self._runs.popitem(last=False)
             if old.out_dir is not None:
                 shutil.rmtree(old.out_dir, ignore_errors=True)
+        self._finished = {k: r for k, r in self._finished.items() if r in self._runs}
+        return state
+
+    def run_key(self, pair: Pair, settings: RunSettings) -> tuple:
+        """What decides a run's outputs: the pair, every setting but the probe pixel, each model's weights."""
+        from dataclasses import replace
+
+        s = replace(settings, probe=None, models=settings.ordered_models())
+        return (pair.key, s, tuple(str(self.checkpoint_for(m)) for m in s.models), self.precision)
+
+    def finish_run(self, state: RunState, final) -> None:
+        """Keep a finished run's last update; the same pair and settings will be answered from it."""
+        state.final = final
+        self._finished[self.run_key(state.pair, state.settings)] = state.run_id
+
+    def finished_run(self, pair: Pair, settings: RunSettings) -> RunState | None:
+        """The kept run with this pair and these settings whose files are all still there, or None."""
+        key = self.run_key(pair, settings)
+        state = self._runs.get(self._finished.get(key, ""))
+        if state is None or state.final is None or not all(Path(f).is_file() for f in state.final.files):
+            self._finished.pop(key, None)
+            return None
+        self._runs.move_to_end(state.run_id)  # shown again: the last run to be forgotten
         return state
 
     def run(self, run_id: str | None) -> RunState:

@@ -319,6 +319,20 @@ class ViserView:
                 return next(reversed(self.runs.values()), None)
             return self.runs.get(label)
 
+    def show_again(self, label: str) -> None:
+        """Make a kept run the latest again (a page re-ran its settings): panels following the latest show it."""
+        with self._lock:
+            if label not in self.runs:
+                return
+            self.runs.move_to_end(label)
+        self._runs_changed()
+
+    def _runs_changed(self) -> None:
+        with self._lock:
+            panels = list(self.panels.values()) + ([self.panel] if self.panel is not None else [])
+        for panel in panels:
+            panel.runs_changed()
+
     def set_scene(self, layers: dict[str, CloudLayer], camera: CameraSpec | None, *, select: str | None = None,
                   label: str | None = None) -> None:
         """Add a run's clouds (name -> layer; "gt" is the ground truth) under `label` (default: a counter);
@@ -329,6 +343,4 @@ class ViserView:
             self.runs.move_to_end(label)
             while len(self.runs) > self.keep_runs:
                 self.runs.popitem(last=False)
-            panels = list(self.panels.values()) + ([self.panel] if self.panel is not None else [])
-        for panel in panels:
-            panel.runs_changed()
+        self._runs_changed()

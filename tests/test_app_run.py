@@ -159,7 +159,8 @@ def test_results_are_cached_per_pair_degradation_model_iters(session):
     pair = tiny_pair()
     list(app_run.run_stream(session, pair, settings()))
     calls = session.forward_calls
-    again = list(app_run.run_stream(session, pair, settings()))
+    # a new run (the probe's case volumes off) whose two models are both in the cache
+    again = list(app_run.run_stream(session, pair, settings(probe_cases=False)))
     assert session.forward_calls == calls  # nothing ran again
     assert [r["cached"] for r in again[-1].metrics] == ["yes", "yes"]
     assert not [u for u in again if u.stage == "iteration"]  # the page shows the cached result at once
@@ -172,6 +173,33 @@ def test_results_are_cached_per_pair_degradation_model_iters(session):
     assert session.forward_calls == calls + 1  # ivf at 5 iterations is new; SGBM is not iterative
     list(app_run.run_stream(session, pair, settings(factor=3.0)))
     assert session.forward_calls == calls + 3  # a new degradation: both again
+
+
+def test_the_same_run_again_is_shown_again_at_once(session):
+    session.viser = RecordingViser()
+    pair = tiny_pair()
+    first = list(app_run.run_stream(session, pair, settings()))[-1]
+    calls, runs = session.forward_calls, len(session._runs)
+    updates = list(app_run.run_stream(session, pair, settings(models=("ivf", "sgbm"))))  # same set, other order
+    assert len(updates) == 1 and updates[0].done and "shown again" in updates[0].status
+    again = updates[0]
+    assert session.forward_calls == calls and len(session._runs) == runs  # no model ran, no new run
+    assert again.run_id == first.run_id and again.files == first.files and again.gallery == first.gallery
+    assert [r["cached"] for r in again.metrics] == ["yes", "yes"]
+    assert [r["EPE"] for r in again.metrics] == [r["EPE"] for r in first.metrics]
+    assert session.viser.shown_again == [first.run_id]
+    moved = list(app_run.run_stream(session, pair, settings(probe=(10, 30))))[-1]  # another probe pixel only
+    assert moved.run_id == first.run_id and (moved.probe.x, moved.probe.y) == (10, 30)
+    assert (first.probe.x, first.probe.y) == (40, 20)
+    for f in first.files:  # a run whose files are gone is run anew
+        if f.endswith(".pfm"):
+            import os
+
+            os.unlink(f)
+    anew = list(app_run.run_stream(session, pair, settings()))[-1]
+    assert anew.run_id != first.run_id and all(os.path.isfile(f) for f in anew.files)
+    session.set_checkpoint("ivf", None)  # other weights: never answered from an earlier run
+    assert list(app_run.run_stream(session, pair, settings()))[-1].run_id != anew.run_id
 
 
 def test_probe_answers_from_the_cache_without_running(session):
@@ -440,8 +468,13 @@ class RecordingViser:
     def __init__(self):
         self.scenes = []
 
+        self.shown_again = []
+
     def set_scene(self, layers, camera, *, select=None, label=None):
         self.scenes.append((layers, camera, select))
+
+    def show_again(self, label):
+        self.shown_again.append(label)
 
 
 def _rrd_depth(path, entity):
@@ -456,7 +489,9 @@ def test_identical_runs_publish_identical_disparities_everywhere(session):
     from ivf.io import read_pfm
 
     session.viser = RecordingViser()
-    finals = [list(app_run.run_stream(session, tiny_pair(), settings()))[-1] for _ in range(2)]
+    # the second run differs only in the probe's case volumes: both models come from the cache and are published
+    # again (an identical run would be shown again as it is)
+    finals = [list(app_run.run_stream(session, tiny_pair(), settings(probe_cases=c)))[-1] for c in (True, False)]
     assert [r["cached"] for r in finals[1].metrics] == ["yes", "yes"]
     pfms = [read_pfm(next(p for p in f.files if p.endswith("ivf_disparity.pfm"))) for f in finals]
     np.testing.assert_array_equal(pfms[0], pfms[1])
@@ -528,7 +563,8 @@ def test_result_cache_is_bounded_by_bytes():
 
 def test_old_runs_and_their_files_are_forgotten(tmp_path):
     session = Session(tmp_path / "runs", model_factory=factory, keep_runs=2)
-    ids = [list(app_run.run_stream(session, tiny_pair(), settings(models=("sgbm",))))[-1].run_id for _ in range(3)]
+    ids = [list(app_run.run_stream(session, tiny_pair(), settings(models=("sgbm",), factor=k)))[-1].run_id
+           for k in (2.0, 3.0, 4.0)]
     assert not (tmp_path / "runs" / ids[0]).exists() and (tmp_path / "runs" / ids[2]).is_dir()
     with pytest.raises(UserError, match="press Run"):
         session.run(ids[0])
