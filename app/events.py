@@ -10,7 +10,7 @@ import numpy as np
 from app import loading
 from app.page import SOURCE_UPLOAD, Page
 from app.probe import ProbeResult, probe_figure, probe_run
-from app.run import run_stream
+from app.run import pushed, run_stream
 from app.samples import Sample, by_name, default_sample
 from app.session import Pair, RunSettings, Session
 from app.sinks import METRIC_COLUMNS
@@ -157,7 +157,7 @@ class Events:
         r = self.request(values)
         pair = self.pair(r)
         settings = r.settings()
-        for u in run_stream(self.session, pair, settings):
+        for u in pushed(run_stream(self.session, pair, settings)):
             warn = "".join(f"\n> ⚠️ {w}" for w in u.warnings)
             elapsed = "" if u.done else f" ({u.elapsed_s:.1f} s)"
             out = {"status": f"**{u.status}**{elapsed}{warn}"}
@@ -195,7 +195,8 @@ class Events:
 
         r = self.request(values)
         pair = self.pair(r)
-        for u in sweep_stream(self.session, pair, r.settings(probe=False), parse_factors(r.sweep_factors or "1:8:1")):
+        factors = parse_factors(r.sweep_factors or "1:8:1")
+        for u in pushed(sweep_stream(self.session, pair, r.settings(probe=False), factors)):
             out = {"sweep_status": f"**{u.status}**", "sweep_table": table(u.rows, ("k", *METRIC_COLUMNS))}
             if u.done:
                 out.update(sweep_plot=sweep_figure(u.rows), sweep_file=u.rrd)

@@ -7,10 +7,12 @@ viser scene, the downloadable files).
     finish(...)  -> Published          disparity, error, confidence, cloud and metrics row of one model
     Publisher.publish(published)       → PageSink, RerunSink, ViserSink, FileSink
     run_stream(session, pair, settings) -> Iterator[RunUpdate]   the whole Run, for the page and tests
+    pushed(updates)                    the same stream produced on its own thread (what the page consumes)
 """
 from __future__ import annotations
 
 import queue
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -27,6 +29,8 @@ STREAM_EVERY_S = 0.2  # at most ~5 page updates per second while a model iterate
 # every forward runs on this one thread (runs are serialised anyway): a new thread per forward would give
 # glibc a new malloc arena each time, and the server would grow with every run
 _FORWARD = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ivf-forward")
+# the producers of `pushed` streams: one per request in flight (waiting ones included), threads reused
+_PRODUCERS = ThreadPoolExecutor(max_workers=32, thread_name_prefix="ivf-run")
 
 
 @dataclass
@@ -187,27 +191,17 @@ def add_case_volumes(session: Session, pair: Pair, prep: Prepared, settings: Run
 
 
 # ------------------------------------------------------------------------------------------------ the run
-def _branch_epe(rec, gt) -> dict[str, float]:
-    from ivf.images import disparity_array
-    from ivf.metrics import epe
-
-    if gt is None:
-        return {}
-    return {b: epe(disparity_array(d), gt) for b in ("cat", "cor") if (d := getattr(rec, f"disp_{b}")) is not None}
-
-
 def _stream_model(session, state: RunState, prep: Prepared, pub: Publisher, page: PageSink, name: str,
                   t0: float) -> Iterator[RunUpdate]:
     """Stream one model's iterations to Rerun and (at most every STREAM_EVERY_S) to the page, then publish it."""
-    settings, gt = state.settings, state.pair.gt
+    settings = state.settings
     last, epes = 0.0, []
     for kind, obj in model_steps(session, state.pair, prep, settings, name):
         if kind == "replay":  # a cached result: its iterations go to the recording only, flushed once
             rec, epe = obj
-            pub.rerun.iteration(name, rec, epe if epe is not None else _branch_epe(rec, gt), flush=False)
+            pub.iteration(name, rec, epe if epe is not None else [], live=False)
         elif kind == "iter":
-            epes.append(_branch_epe(obj, gt))
-            pub.rerun.iteration(name, obj, epes[-1])
+            pub.iteration(name, obj, epes)  # its branch EPEs are appended to epes off the page's path
             if time.perf_counter() - last >= STREAM_EVERY_S:
                 last = time.perf_counter()
                 page.preview(name, obj)
@@ -273,11 +267,16 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
         with RerunSink(state, prep, session.viewer_url, probe_xy) as rerun_sink:
             pub = Publisher(state, prep, page, rerun_sink, ViserSink(session.viser, state, prep), FileSink(state))
             page.warnings += rerun_sink.warnings
-            yield page.update("inputs ready", t0, stage="inputs")
-            for name in settings.ordered_models():
-                yield page.update(f"running {name}" + ("" if name == "sgbm" else f" ({settings.iters} iterations)")
-                                  + " …", t0, stage="start", model=name)
-                yield from _stream_model(session, state, prep, pub, page, name, t0)
+            try:
+                yield page.update("inputs ready", t0, stage="inputs")
+                for name in settings.ordered_models():
+                    yield page.update(f"running {name}" + ("" if name == "sgbm" else
+                                                           f" ({settings.iters} iterations)") + " …",
+                                      t0, stage="start", model=name)
+                    yield from _stream_model(session, state, prep, pub, page, name, t0)
+            except BaseException:  # a model failed or the page went away: never close the recording under them
+                pub.drain(quiet=True)
+                raise
             pub.close()
             if settings.probe_cases:
                 for name, res in state.results.items():
@@ -296,3 +295,62 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
     finally:
         session.release_heavy()
         trim_memory()
+
+
+def pushed(updates: Iterator[RunUpdate]) -> Iterator[RunUpdate]:
+    """Produce `updates` on a thread of their own and yield them as they come, the newest only when several
+    are waiting (its gallery marked changed if any skipped one changed it; done and model_done updates are
+    never skipped).
+
+    A web page pulls a generator: the next step (e.g. starting the next model) would wait until the page has
+    fetched the previous update. Here the run goes on while the page catches up. Closing this generator (the
+    page went away) stops the run at its next update."""
+    q: queue.Queue = queue.Queue()
+    stop = threading.Event()
+
+    def produce() -> None:
+        try:
+            for u in updates:
+                q.put(("update", u))
+                if stop.is_set():
+                    break
+        except BaseException as exc:  # handed to the consumer
+            q.put(("error", exc))
+        finally:
+            close = getattr(updates, "close", None)
+            if close is not None:
+                close()
+            q.put(("end", None))
+
+    _PRODUCERS.submit(produce)
+    try:
+        while True:
+            batch = [q.get()]
+            while not q.empty():
+                batch.append(q.get_nowait())
+            for kind, obj in _coalesced(batch):
+                if kind == "error":
+                    raise obj
+                if kind == "end":
+                    return
+                yield obj
+    finally:
+        stop.set()
+
+
+def _coalesced(batch: list[tuple[str, Any]]) -> list[tuple[str, Any]]:
+    """Drop the streamed updates that a later one in the same batch supersedes (iterations, statuses)."""
+    from dataclasses import replace
+
+    out: list[tuple[str, Any]] = []
+    changed = False
+    for i, (kind, u) in enumerate(batch):
+        later = i + 1 < len(batch) and batch[i + 1][0] == "update"
+        # RunUpdate or app.sweep.SweepUpdate (cumulative rows, no gallery, no stages)
+        if kind == "update" and later and not (u.done or getattr(u, "stage", "") == "model_done"):
+            changed |= getattr(u, "gallery_changed", False)
+            continue
+        if kind == "update" and changed:
+            u, changed = replace(u, gallery_changed=True), False
+        out.append((kind, u))
+    return out

@@ -1,5 +1,7 @@
-"""Where a Run's results go. `Publisher.finish` computes a model's error map, confidence, point cloud and
-metrics row once (`Published`); `Publisher.publish` hands that same object to every sink:
+"""Where a Run's results go. `Publisher.finish` computes a model's error map, confidence and metrics row once
+(`Published`); `Publisher.publish` hands that same object to every sink — the page's at once, the others (with
+the point cloud, made once for them) in order on one background thread, so the next model starts while the
+recording, the files and the 3D scene are written; `Publisher.close` waits for them:
 
     PageSink    gallery PNGs (each written once, under a fresh name), metrics rows, files, warnings
     RerunSink   the run's recording (.rrd, and the live viewer when there is one)
@@ -9,12 +11,16 @@ metrics row once (`Published`); `Publisher.publish` hands that same object to ev
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from app.session import ModelResult, RunState
+
+# the Rerun / viser / file sinks of every run, in submission order (one thread: see app.run's _FORWARD)
+_BACKGROUND = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ivf-publish")
 
 
 @dataclass
@@ -40,15 +46,16 @@ class RunUpdate:
 @dataclass
 class Published:
     """One model's finished result as every sink sees it. error: H,W |d - gt| px or None; confidence: H,W in
-    [0, 1] or None; cloud: ivf.geometry.Cloud; row: the metrics table row."""
+    [0, 1] or None; row: the metrics table row; cloud: ivf.geometry.Cloud (made on the background thread, for
+    the sinks that need it; None on the page's copy)."""
 
     model: str
     result: ModelResult
     cached: bool
     error: np.ndarray | None
     confidence: np.ndarray | None
-    cloud: Any
     row: dict
+    cloud: Any = None
 
 
 def metrics_row(model: str, res: ModelResult, gt, iters: int, cached: bool) -> dict:
@@ -280,15 +287,19 @@ def _write_confidence(path, conf: np.ndarray) -> None:
 
 
 class Publisher:
-    """Computes each model's `Published` once and hands it to every sink."""
+    """Computes each model's `Published` once and hands it to every sink: the page's at once, the rest in order
+    on the background thread (their errors re-raise in `close` / `drain`)."""
 
     def __init__(self, state: RunState, prep, page: PageSink, rerun: RerunSink, viser: ViserSink,
                  files: FileSink) -> None:
         self.state, self.prep = state, prep
         self.page, self.rerun, self.viser, self.files = page, rerun, viser, files
+        self._pending: list[Future] = []
+
+    def _later(self, fn, *args, **kw) -> None:
+        self._pending.append(_BACKGROUND.submit(fn, *args, **kw))
 
     def finish(self, result: ModelResult, cached: bool) -> Published:
-        from ivf.geometry import make_cloud
         from ivf.images import disparity_array
         from ivf.metrics import error_map
 
@@ -296,19 +307,45 @@ class Publisher:
         err = error_map(result.disparity, gt) if gt is not None else None
         conf_t = getattr(result.prediction, "confidence", None)
         conf = disparity_array(conf_t) if conf_t is not None else None
-        cloud = make_cloud(result.disparity, self.state.pair.left, self.prep.calib, error_px=err, confidence=conf)
         row = metrics_row(result.model, result, gt, self.state.settings.iters, cached)
-        return Published(result.model, result, cached, err, conf, cloud, row)
+        return Published(result.model, result, cached, err, conf, row)
+
+    def iteration(self, model: str, record, epe, *, live: bool = True) -> None:
+        """An iteration into the recording (live: flushed to the viewer at once). epe: its branch EPEs, or a
+        list to append them to once computed (off the page's path) when the pair has GT."""
+        def work() -> None:
+            found = epe
+            if isinstance(epe, list):
+                found = _branch_epe(record, self.state.pair.gt)
+                epe.append(found)
+            self.rerun.iteration(model, record, found, flush=live)
+
+        self._later(work)
 
     def publish(self, p: Published) -> None:
+        self.page.publish(p)
+        self._later(self._publish_rest, p, list(self.page.rows))
+
+    def _publish_rest(self, p: Published, rows: list[dict]) -> None:
+        from ivf.geometry import make_cloud
+
+        p = replace(p, cloud=make_cloud(p.result.disparity, self.state.pair.left, self.prep.calib,
+                                        error_px=p.error, confidence=p.confidence))
         for sink in (self.viser, self.files):
             sink.publish(p)
-        self.page.publish(p)
+        self.rerun.publish(p, rows)
+
+    def drain(self, *, quiet: bool = False) -> None:
+        """Wait for the background sinks; the first error among them re-raises here (unless quiet)."""
+        pending, self._pending = self._pending, []
+        errors = [exc for f in pending if (exc := f.exception()) is not None]
         self.page.files = list(self.files.files)
-        self.rerun.publish(p, self.page.rows)
+        if errors and not quiet:
+            raise errors[0]
 
     def close(self) -> None:
         """After the last model: the GT cloud beside the models' (Rerun, viser), then the viser scene."""
+        self.drain()
         from ivf.geometry import make_cloud
 
         gt = self.state.pair.gt
@@ -317,3 +354,13 @@ class Publisher:
             self.rerun.gt_cloud(cloud)
             self.viser.gt_cloud(cloud)
         self.viser.close()
+
+
+def _branch_epe(rec, gt) -> dict[str, float]:
+    """EPE of an iteration's GRU branches against GT ({} without GT)."""
+    from ivf.images import disparity_array
+    from ivf.metrics import epe
+
+    if gt is None:
+        return {}
+    return {b: epe(disparity_array(d), gt) for b in ("cat", "cor") if (d := getattr(rec, f"disp_{b}")) is not None}

@@ -639,3 +639,41 @@ def test_page_images_are_files_named_by_content_and_never_rewritten(tmp_path):
     for i in range(5):
         image_file(tmp_path, texture(20, 30, seed=i + 1), keep=3)
     assert len(list(tmp_path.glob("*.png"))) == 3  # bounded
+
+
+def test_a_failing_background_sink_fails_the_run_and_the_next_run_works(session, monkeypatch):
+    from app import sinks
+
+    def full(self, p):
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(sinks.FileSink, "publish", full)
+    with pytest.raises(OSError, match="No space"):
+        list(app_run.run_stream(session, tiny_pair(), settings()))
+    monkeypatch.undo()
+    monkeypatch.setattr(app_run, "STREAM_EVERY_S", 0.0)
+    final = list(app_run.run_stream(session, tiny_pair(), settings()))[-1]  # the lock was released
+    assert final.done and any(f.endswith("ivf_disparity.pfm") for f in final.files)
+
+
+def test_a_pushed_run_goes_on_while_the_page_is_slow_and_skips_only_superseded_updates(session):
+    import time
+
+    direct = list(app_run.run_stream(session, tiny_pair(), settings(factor=3.0)))
+    pulled = []
+    for u in app_run.pushed(app_run.run_stream(session, tiny_pair(), settings())):
+        pulled.append(u)
+        time.sleep(0.2)  # a page that takes its time to fetch each update
+    assert pulled[-1].done and pulled[-1].metrics and len(pulled) < len(direct)
+    assert [u.model for u in pulled if u.stage == "model_done"] == ["sgbm", "ivf"]  # never skipped
+    assert all(u.gallery_changed for u in pulled if u.stage == "model_done")
+    with pytest.raises(UserError, match="outside"):  # errors of the run reach the page
+        list(app_run.pushed(app_run.run_stream(session, tiny_pair(), settings(probe=(W + 5, 0)))))
+
+
+def test_closing_a_pushed_run_stops_it_and_frees_the_server(session):
+    stream = app_run.pushed(app_run.run_stream(session, tiny_pair(), settings(iters=20)))
+    next(stream)
+    stream.close()  # the page went away
+    with session.heavy(timeout_s=10):  # the producer stopped and released the lock
+        pass

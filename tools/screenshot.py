@@ -151,9 +151,10 @@ async def shoot(url: str, out: Path, args) -> dict:
     return info
 
 
-RUN_ID = re.compile(r"run (\d{8}-\d{6}-\w+)")
+# the status line of a finished run (compared with the one before: a run shown again keeps its run id)
+DONE = re.compile(r"done in [0-9.]+ s · run [^\n]*")
 # what the page shows as a run goes on (status line, gallery captions) -> the moment it first appears
-MILESTONES = {"first_update_s": "inputs ready", "sgbm_disparity_s": "sgbm · EPE", "ivf_iteration_s": "ivf: iteration",
+MILESTONES = {"sgbm_disparity_s": "sgbm · EPE", "ivf_iteration_s": "ivf: iteration",
               "ivf_disparity_s": "ivf · EPE"}
 
 
@@ -162,13 +163,17 @@ async def _watch_run(evaluate, timeout_s: float, poll_s: float = 0.1) -> dict:
     t0 = time.monotonic()
     seen: dict = {}
     before = await evaluate(PAGE_TEXT) or ""
-    old_run = RUN_ID.findall(before)
+    old_done = DONE.findall(before)
     while time.monotonic() - t0 < timeout_s:
         text = await evaluate(PAGE_TEXT) or ""
         for key, needle in MILESTONES.items():
-            if key not in seen and needle in text and (needle not in before or key == "first_update_s"):
+            if key not in seen and needle in text and needle not in before:
                 seen[key] = round(time.monotonic() - t0, 2)
-        if ("done in" in text and RUN_ID.findall(text) != old_run) or "Error" in text:
+                line = next((ln for ln in text.splitlines() if needle in ln), "")
+                server = re.search(r"\(([0-9.]+) s\)", line)  # the server's own elapsed time in the status
+                if server:
+                    seen[key.replace("_s", "_server_s")] = float(server.group(1))
+        if ("done in" in text and DONE.findall(text) != old_done) or "Error" in text:
             break
         await asyncio.sleep(poll_s)
     seen["done_s"] = round(time.monotonic() - t0, 2)
