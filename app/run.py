@@ -173,8 +173,8 @@ def run_model(session: Session, pair: Pair, prep: Prepared, settings: RunSetting
 
 def add_case_volumes(session: Session, pair: Pair, prep: Prepared, settings: RunSettings, res: ModelResult
                      ) -> str | None:
-    """The probe's ideal / asymmetric / degraded volumes of a network, kept in its cached result; returns a
-    warning when the model has none."""
+    """The probe's ideal / asymmetric / degraded volumes of a network, kept in the run's result `res` and in its
+    cached result; returns a warning when the model has none."""
     from ivf.probe import case_volumes
 
     if res.case_volumes or res.model not in NETWORKS:
@@ -186,7 +186,11 @@ def add_case_volumes(session: Session, pair: Pair, prep: Prepared, settings: Run
     except UserError as exc:
         return f"{res.model}: no cost volumes for the probe ({exc})"
     res.case_seconds = time.perf_counter() - t
-    session.cache.put(session.cache_key(pair, prep.spec, res.model, settings), res)  # recount its bytes
+    key = session.cache_key(pair, prep.spec, res.model, settings)
+    cached = session.cache.get(key)
+    if cached is not None:
+        cached.case_volumes, cached.case_seconds = res.case_volumes, res.case_seconds
+        session.cache.put(key, cached)  # recount its bytes
     return None
 
 
@@ -212,7 +216,7 @@ def _stream_model(session, state: RunState, prep: Prepared, pub: Publisher, page
             result, cached = obj
             if not cached:
                 result.iteration_epe = epes
-            state.results[name] = result
+            state.results[name] = result.light()  # the trace stays in the (bounded) cache only
             pub.publish(pub.finish(result, cached))
             yield page.update(f"{name} done in {result.seconds:.2f} s" + (" (cached)" if cached else ""), t0,
                               stage="model_done", model=name)

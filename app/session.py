@@ -137,6 +137,16 @@ class ModelResult:
     iteration_epe: list = field(default_factory=list)  # per record {"cat"|"cor": EPE px} (empty without GT)
     files: list = field(default_factory=list)  # the downloads written for it (a cached re-run links them)
 
+    def light(self) -> "ModelResult":
+        """This result without its trace (what a kept run needs to answer pixel clicks: the disparity, the
+        volumes and the case volumes; the trace, most of a network's bytes, stays in the result cache only)."""
+        from dataclasses import replace
+
+        pred = self.prediction
+        if pred is not None and getattr(pred, "trace", None) is not None:
+            pred = replace(pred, trace=None)
+        return replace(self, records=[], prediction=pred)
+
     @property
     def nbytes(self) -> int:
         """Bytes held by the arrays and tensors of this result (disparity, trace, volumes, case volumes)."""
@@ -147,7 +157,7 @@ class ModelResult:
 
 @dataclass
 class RunState:
-    """What a finished (or running) run keeps for pixel clicks and downloads."""
+    """What a finished (or running) run keeps for pixel clicks and downloads (results: ModelResult.light())."""
 
     run_id: str
     pair: Pair

@@ -677,3 +677,19 @@ def test_closing_a_pushed_run_stops_it_and_frees_the_server(session):
     stream.close()  # the page went away
     with session.heavy(timeout_s=10):  # the producer stopped and released the lock
         pass
+
+
+def test_kept_runs_hold_no_trace_and_the_cache_counts_shared_buffers_once(session):
+    from app.cache import nbytes
+
+    final = list(app_run.run_stream(session, tiny_pair(), settings()))[-1]
+    kept = session.run(final.run_id).results["ivf"]
+    assert kept.records == [] and kept.prediction.trace is None  # the trace lives in the cache only
+    assert kept.prediction.volumes and kept.case_volumes  # what pixel clicks need is kept
+    cached = session.cache.get(session.cache_key(tiny_pair(), settings().degradation(), "ivf", settings()))
+    assert cached.records and cached.prediction.trace and cached.case_volumes
+    trace = nbytes(cached.records)  # the records and the Prediction's trace hold the same tensors
+    assert trace > 0 and nbytes(cached.prediction.trace) == trace
+    assert nbytes(kept) < cached.nbytes <= trace + nbytes(kept)  # the trace counted once, not twice
+    a = np.zeros((100, 100), np.float32)
+    assert nbytes([a, a, a[:10]]) == a.nbytes and nbytes([torch.zeros(10), torch.zeros(10)]) == 80
