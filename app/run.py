@@ -251,6 +251,7 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
     done=True, the metrics table, the download files and the probe at settings.probe (default: the centre).
     """
     from app.probe import probe_state
+    from ivf.rerun_log import release_dropped_recordings
 
     h, w = pair.left.shape[:2]
     if settings.probe is not None and not (0 <= settings.probe[0] < w and 0 <= settings.probe[1] < h):
@@ -298,6 +299,7 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
         yield final
     finally:
         session.release_heavy()
+        release_dropped_recordings()  # this run's recording (and the probe's) once dropped
         trim_memory()
 
 

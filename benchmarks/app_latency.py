@@ -9,7 +9,9 @@ Per model one fresh run (empty result cache; the model is built beforehand, its 
   own first     first update with this model's own disparity (SGBM: its result; networks: iteration 1)
   disparity     this model's final disparity is on the page (model_done)
   complete      the run is finished (includes the probe's extra cost-volume passes unless --no-cases)
-then the same run again (cached: no model runs) and one pixel click (probe) on the cached run.
+then the same run again (shown again: the same pair and settings answer with that run), a new run whose
+models all come from the result cache (the same settings with the probe's cost cases toggled: a new recording,
+files and gallery), and one pixel click (probe) on the run.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ import json
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -44,6 +47,36 @@ def measure(session, pair, settings, name: str) -> dict:
     return out
 
 
+def model_row(session, pair, name: str, args) -> dict:
+    """One model's row: a fresh run, the same run again, a new run from the cache, a pixel click."""
+    from app import run as app_run
+    from app.probe import probe_run
+    from app.session import RunSettings
+
+    h, w = pair.left.shape[:2]
+    t = time.perf_counter()
+    try:
+        _, label = session.model(name, phase2_start=7 if name == "ivf" else None)
+    except Exception as exc:  # report and go on
+        return {"model": name, "error": str(exc)[:120]}
+    build_s = time.perf_counter() - t
+    settings = RunSettings(models=(name,), factor=args.factor, color=args.color, iters=args.iters,
+                           phase2_start=7 if name == "ivf" else None, probe_cases=not args.no_cases)
+    session.cache.clear()
+    row = measure(session, pair, settings, name)
+    row.update(build_s=build_s, weights=label)
+    t = time.perf_counter()
+    list(app_run.run_stream(session, pair, settings))
+    row["cached_rerun_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    list(app_run.run_stream(session, pair, replace(settings, probe_cases=not settings.probe_cases)))
+    row["cached_models_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    probe_run(session, row["run_id"], w // 3, h // 3)
+    row["probe_click_s"] = time.perf_counter() - t
+    return row
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--models", default="sgbm,ivf,igev,mc,mc+a")
@@ -61,8 +94,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     from app import loading, samples
     from app import run as app_run
-    from app.probe import probe_run
-    from app.session import RunSettings, Session
+    from app.session import Session
 
     app_run.STREAM_EVERY_S = 0.0  # report the true first iteration, not a throttled one
     found = samples.discover()
@@ -77,31 +109,13 @@ def main(argv=None) -> int:
         session = Session(tmp)
         session.model("sgbm")
         for name in args.models.split(","):
-            t = time.perf_counter()
-            try:
-                _, label = session.model(name, phase2_start=7 if name == "ivf" else None)
-            except Exception as exc:  # report and go on
-                rows.append({"model": name, "error": str(exc)[:120]})
-                continue
-            build_s = time.perf_counter() - t
-            settings = RunSettings(models=(name,), factor=args.factor, color=args.color, iters=args.iters,
-                                   phase2_start=7 if name == "ivf" else None, probe_cases=not args.no_cases)
-            session.cache.clear()
-            row = measure(session, pair, settings, name)
-            row.update(build_s=build_s, weights=label)
-            t = time.perf_counter()
-            list(app_run.run_stream(session, pair, settings))
-            row["cached_rerun_s"] = time.perf_counter() - t
-            t = time.perf_counter()
-            probe_run(session, row["run_id"], w // 3, h // 3)
-            row["probe_click_s"] = time.perf_counter() - t
-            rows.append(row)
+            rows.append(model_row(session, pair, name, args))
             print(f"  {name}: done", file=sys.stderr)
 
     print(f"\napp latency on {sample.name} ({w}x{h}), right view k={args.factor:g} {args.color}, "
           f"{args.iters} iterations, {args.threads} threads, cost cases {'off' if args.no_cases else 'on'}")
     cols = ["model", "build_s", "first_frame_s", "own_first_s", "disparity_s", "complete_s", "forward_s",
-            "cached_rerun_s", "probe_click_s"]
+            "cached_rerun_s", "cached_models_s", "probe_click_s"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     for r in rows:

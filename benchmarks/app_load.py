@@ -46,6 +46,18 @@ def one_run(url: str, models: list[str], factor: float, iters: int) -> dict:
             "epe": {r[0]: r[3] for r in rows}, "queued": any("waiting" in s for s in statuses)}
 
 
+def _grown(before):
+    """Print the 8 allocation sites (Python) that grew most since `before`; returns the new snapshot."""
+    import tracemalloc
+
+    snap = tracemalloc.take_snapshot()
+    if before is not None:
+        for stat in snap.compare_to(before, "traceback")[:8]:
+            where = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in stat.traceback[:4])
+            print(f"    +{stat.size_diff / 2**20:.1f} MB in {stat.count_diff:+d} blocks at {where}")
+    return snap
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--clients", type=int, default=8)
@@ -54,7 +66,13 @@ def main(argv=None) -> int:
     ap.add_argument("--iters", type=int, default=8)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cache-mb", type=int, default=1024)
+    ap.add_argument("--trace-malloc", action="store_true",
+                    help="also print the Python allocation sites that grew most in each round (tracemalloc)")
     args = ap.parse_args(argv)
+    if args.trace_malloc:
+        import tracemalloc
+
+        tracemalloc.start(8)
     from app.cli import parse, start_app
 
     models = args.models.split(",")
@@ -67,7 +85,7 @@ def main(argv=None) -> int:
             print(f"after the first run: RSS {rss0:.0f} MB (EPE {base['epe']})")
             print("| round | runs | wall s | slowest first update s | all done, EPE finite | RSS MB | RSS / first |")
             print("|---|---|---|---|---|---|---|")
-            ok = True
+            ok, snap = True, None
             for r in range(args.rounds):
                 factors = [1.25 + 0.25 * (r * args.clients + i) for i in range(args.clients)]  # all distinct
                 t = time.perf_counter()
@@ -79,6 +97,8 @@ def main(argv=None) -> int:
                 print(f"| {r + 1} | {len(res)} | {time.perf_counter() - t:.1f} | "
                       f"{max(x['first_s'] for x in res):.2f} | {'yes' if good else 'NO'} | {rss:.0f} | "
                       f"{rss / rss0:.2f} |")
+                if args.trace_malloc:
+                    snap = _grown(snap)
             again = one_run(handle.url, models, 1.0, args.iters)
             same = again["epe"] == base["epe"]
             print(f"the first settings again: EPE {'identical' if same else 'DIFFERENT'} ({again['epe']})")

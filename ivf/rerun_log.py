@@ -195,6 +195,16 @@ def viewer_reachable(url: str, timeout_s: float = 0.5) -> bool:
         return False
 
 
+def release_dropped_recordings() -> None:
+    """Free the recordings Python has let go of. The SDK keeps every RecordingStream created from Python (and
+    its batcher thread and buffers) after it is dropped, until told to clean up (rr.init does so; see
+    rerun-io/rerun#2116): a server that makes a recording per request grows by a few MB per recording
+    otherwise. Safe at any time: recordings still referenced are left alone."""
+    import rerun_bindings
+
+    rerun_bindings.flush_and_cleanup_orphaned_recordings()
+
+
 def _sinks(rrd_path: Path, viewer_url: str | None) -> list:
     sinks = [rr.FileSink(str(rrd_path))]
     if viewer_url:

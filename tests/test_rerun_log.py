@@ -226,3 +226,27 @@ def test_confidence_is_logged_beside_the_disparity(tmp_path):
         log.log_confidence("ivf", conf)
     assert "/world/camera/ivf/confidence" in entities(path)
     np.testing.assert_allclose(depth_array(path, "/world/camera/ivf/confidence"), conf, atol=1e-6)
+
+
+def test_dropped_recordings_are_released(tmp_path):
+    """The SDK keeps a dropped recording's two threads (batcher, stream) until told to clean up; the blueprint's
+    own in-memory stream it keeps regardless (2 threads per recording: the rest of rerun-io/rerun#2116)."""
+    import gc
+    import os
+
+    from ivf.rerun_log import RunLog, release_dropped_recordings
+
+    def threads() -> int:
+        return len(os.listdir("/proc/self/task"))
+
+    if not os.path.isdir("/proc/self/task"):
+        pytest.skip("needs Linux's /proc")
+    release_dropped_recordings()
+    before = threads()
+    for i in range(3):
+        log = RunLog(f"drop{i}", tmp_path / f"drop{i}.rrd", ["sgbm"])
+        log.close()
+        del log
+    gc.collect()
+    release_dropped_recordings()
+    assert threads() - before <= 2 * 3  # 4 per recording without the release
