@@ -40,7 +40,12 @@ def one_run(url: str, models: list[str], factor: float, iters: int) -> dict:
     for out in job:
         first = first or time.perf_counter() - t0
         statuses.append(out[0])
-    final = job.outputs()[-1]
+    outs = job.outputs()
+    if not outs or "done" not in statuses[-1]:
+        exc = job.exception()
+        return {"factor": factor, "first_s": first, "total_s": time.perf_counter() - t0, "done": False,
+                "epe": {}, "queued": False, "error": f"{type(exc).__name__}: {exc}" if exc else statuses[-1:]}
+    final = outs[-1]
     rows = final[2]["data"]
     return {"factor": factor, "first_s": first, "total_s": time.perf_counter() - t0, "done": "done" in statuses[-1],
             "epe": {r[0]: r[3] for r in rows}, "queued": any("waiting" in s for s in statuses)}
@@ -87,15 +92,19 @@ def main(argv=None) -> int:
             print("|---|---|---|---|---|---|---|")
             ok, snap = True, None
             for r in range(args.rounds):
-                factors = [1.25 + 0.25 * (r * args.clients + i) for i in range(args.clients)]  # all distinct
+                # all distinct across rounds, inside the page's k range (1, 8]
+                factors = [1.125 + 0.125 * ((r * args.clients + i) % 56) for i in range(args.clients)]
                 t = time.perf_counter()
                 with ThreadPoolExecutor(args.clients) as pool:
                     res = list(pool.map(lambda f: one_run(handle.url, models, f, args.iters), factors))
                 good = all(x["done"] and all(v is not None and v == v for v in x["epe"].values()) for x in res)
+                for x in res:
+                    if "error" in x:
+                        print(f"  k = {x['factor']}: {x['error']}")
                 ok &= good
                 rss = rss_mb()
                 print(f"| {r + 1} | {len(res)} | {time.perf_counter() - t:.1f} | "
-                      f"{max(x['first_s'] for x in res):.2f} | {'yes' if good else 'NO'} | {rss:.0f} | "
+                      f"{max(x['first_s'] or float('nan') for x in res):.2f} | {'yes' if good else 'NO'} | {rss:.0f} | "
                       f"{rss / rss0:.2f} |")
                 if args.trace_malloc:
                     snap = _grown(snap)
