@@ -161,6 +161,11 @@ class Events:
             warn = "".join(f"\n> ⚠️ {w}" for w in u.warnings)
             elapsed = "" if u.done else f" ({u.elapsed_s:.1f} s)"
             out = {"status": f"**{u.status}**{elapsed}{warn}"}
+            if u.again and u.run_id == r.run_id:  # this page shows that run already: only what differs
+                if self._probe_moved(u):
+                    out.update(self._probe_outputs(u.probe, pair.left))
+                yield out
+                continue
             if u.gallery_changed and u.gallery:
                 out["outputs"] = u.gallery
             if u.metrics or u.done:
@@ -171,11 +176,17 @@ class Events:
             yield out
 
     def _probe_outputs(self, p: ProbeResult | None, left: np.ndarray) -> dict:
+        """The probe's text, plot, marked left image and pixel box."""
         if p is None:
             return {"probe_md": "", "probe_plot": None}
         return {"probe_md": p.markdown, "probe_plot": probe_figure(p),
                 "left_img": image_file(self.session.out_dir / "images", marked(left, p.x, p.y)),
                 "probe_text": f"{p.x}, {p.y}"}
+
+    def _probe_moved(self, u) -> bool:
+        """Whether a run shown again has its probe at another pixel than its first showing."""
+        shown = self.session.run(u.run_id).final.probe
+        return u.probe is not None and (shown is None or (shown.x, shown.y) != (u.probe.x, u.probe.y))
 
     def probe(self, values: dict, xy: tuple[int, int] | None = None) -> dict:
         """The probe at a clicked pixel (xy) or at the typed one, from the run's cache."""

@@ -238,7 +238,7 @@ def _shown_again(session: Session, state: RunState, probe_xy: tuple[int, int], t
     status = (f"done in {time.perf_counter() - t0:.2f} s · run {state.run_id} (the same pair and settings as "
               "this earlier run: its results are shown again, nothing was recomputed)")
     return replace(final, status=status, gallery_changed=True, probe=probe, elapsed_s=time.perf_counter() - t0,
-                   metrics=[{**row, "cached": "yes"} for row in final.metrics])
+                   metrics=[{**row, "cached": "yes"} for row in final.metrics], again=True)
 
 
 def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[RunUpdate]:

@@ -41,6 +41,7 @@ class RunUpdate:
     iteration: int | None = None
     done: bool = False
     elapsed_s: float = 0.0
+    again: bool = False  # an earlier run with the same pair and settings, shown again (app.run._shown_again)
 
 
 @dataclass

@@ -693,3 +693,21 @@ def test_kept_runs_hold_no_trace_and_the_cache_counts_shared_buffers_once(sessio
     assert nbytes(kept) < cached.nbytes <= trace + nbytes(kept)  # the trace counted once, not twice
     a = np.zeros((100, 100), np.float32)
     assert nbytes([a, a, a[:10]]) == a.nbytes and nbytes([torch.zeros(10), torch.zeros(10)]) == 80
+
+
+def test_run_again_on_the_page_that_shows_that_run_sends_only_what_differs(session, monkeypatch):
+    from app.events import Events
+    from app.page import Page
+
+    ev = Events(session, [], Page(**{f: None for f in Page.__dataclass_fields__}))
+    monkeypatch.setattr(ev, "pair", lambda r: tiny_pair())
+    values = dict(models=["sgbm", "ivf"], factor=2.0, color="gray", iters=6, phase2=3, probe_text="40, 20")
+    run = list(ev.run(values))
+    first = run[-1]
+    assert any("outputs" in u for u in run) and "probe_plot" in first and first["run_id"]
+    again = list(ev.run({**values, "run_id": first["run_id"]}))
+    assert len(again) == 1 and set(again[0]) == {"status"} and "shown again" in again[0]["status"]
+    elsewhere = list(ev.run(values))[-1]  # a page showing no run (or another) gets the whole run
+    assert elsewhere["run_id"] == first["run_id"] and "outputs" in elsewhere and "files" in elsewhere
+    moved = list(ev.run({**values, "run_id": first["run_id"], "probe_text": "10, 30"}))[-1]
+    assert "probe_md" in moved and "(10, 30)" in moved["probe_md"] and "outputs" not in moved
