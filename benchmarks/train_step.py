@@ -2,6 +2,7 @@
 step timed in the same run as the reference ratio (the host's speed drifts: compare within one run).
 
     python benchmarks/train_step.py [--batch 4] [--crop 192 256] [--iters 8] [--precision bf16] [--rounds 3]
+        [--depthwise fp32|bf16|both]
         [--models ivf:small,ivf:small:corr.backbone=convnext_atto,igev:small,mc:small,igev:full]
 
 A model spec is NAME:SIZE[:SETTING[;SETTING]] with `--set`-style settings (ivf.models.settings).
@@ -20,12 +21,17 @@ import torch
 
 from ivf.losses import model_loss
 from ivf.models import load
+from ivf.nn.blocks import CPUDepthwiseConv2d
 from ivf.training.trainer import batchnorm2d_names, freeze_batchnorm2d
 
 
 def make_step(name: str, size: str, batch: int, crop: tuple[int, int], iters: int, precision: str,
-              settings: tuple[str, ...] = ()):
+              settings: tuple[str, ...] = (), depthwise_fp32: bool = True):
     model = load(name, size=size, random_weights=True, settings=settings)
+    if not depthwise_fp32:  # back to plain Conv2d: depthwise convolutions under bf16 autocast too
+        for m in model.modules():
+            if type(m) is CPUDepthwiseConv2d:
+                m.__class__ = torch.nn.Conv2d
     model.train()
     freeze_batchnorm2d(model, batchnorm2d_names(model, "auto"))  # as the trainer does from scratch (none)
     opt = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=1e-5, eps=1e-8, foreach=True)
@@ -58,23 +64,32 @@ def main() -> None:
     ap.add_argument("--precision", default="bf16", choices=["bf16", "fp32"])
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--depthwise", default="fp32", choices=["fp32", "bf16", "both"],
+                    help="depthwise convolutions in fp32 under bf16 autocast (the library's default), in bf16 "
+                         "(plain autocast), or both side by side")
     ap.add_argument("--models", default="ivf:small,ivf:small:corr.backbone=convnext_atto,igev:small,mc:small,"
                                         "igev:full")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     specs = [(s.split(":") + [""])[:3] for s in args.models.split(",")]
     steps = {}
+    modes = {"fp32": [True], "bf16": [False], "both": [True, False]}[args.depthwise]
     for name, size, extra in specs:
         settings = tuple(x for x in extra.split(";") if x)
-        model, step = make_step(name, size, args.batch, tuple(args.crop), args.iters, args.precision, settings)
-        step()  # warm-up
-        steps[(name, size + (":" + extra if extra else ""))] = (step, sum(p.numel() for p in model.parameters()))
+        for fp32 in modes:
+            model, step = make_step(name, size, args.batch, tuple(args.crop), args.iters, args.precision, settings,
+                                    depthwise_fp32=fp32)
+            step()  # warm-up
+            label = size + (":" + extra if extra else "") + ("" if len(modes) == 1 else
+                                                             f" dw {'fp32' if fp32 else 'bf16'}")
+            steps[(name, label)] = (step, sum(p.numel() for p in model.parameters()))
     times = {k: [] for k in steps}
     for _ in range(args.rounds):
         for k, (step, _) in steps.items():
             step()  # the first step after another model's is slower (caches, allocator): training runs
             times[k].append(step())  # steps back to back, so the timed one follows a step of the same model
-    ref = statistics.median(times[("igev", "full")]) if ("igev", "full") in times else None
+    ref = next((statistics.median(ts) for (n, size), ts in times.items() if n == "igev" and size.startswith("full")),
+               None)
     print(f"train step: batch {args.batch}, crop {args.crop[0]}x{args.crop[1]}, iters {args.iters}, "
           f"{args.precision}, {args.threads} threads, median of {args.rounds} rounds")
     print(f"{'model':<40}{'params':>10}{'s/step':>10}{'min':>8}{'max':>8}{'vs igev full':>14}")

@@ -130,3 +130,36 @@ def test_convex_upsample_equals_raft_formulation():
     nb = F.unfold(f * disp, 3, padding=1).view(2, 1, 9, 1, 1, 3, 5)
     ref = (m * nb).sum(2).permute(0, 1, 4, 2, 5, 3).reshape(2, 1, 3 * f, 5 * f)
     assert torch.allclose(convex_upsample(disp, mask, f), ref, atol=1e-5)
+
+
+def test_depthwise_convolutions_run_fp32_under_cpu_autocast_with_the_same_weights():
+    import timm
+
+    from ivf.nn.blocks import CPUDepthwiseConv2d, depthwise_fp32_on_cpu
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Conv2d(4, 8, 3, padding=1), torch.nn.Conv2d(8, 8, 7, padding=3, groups=8),
+                              torch.nn.Conv2d(8, 8, 3, padding=1, groups=8))
+    keys = list(net.state_dict())
+    assert depthwise_fp32_on_cpu(net) == 1 and list(net.state_dict()) == keys
+    assert [type(m) for m in net] == [torch.nn.Conv2d, CPUDepthwiseConv2d, torch.nn.Conv2d]  # 7x7 depthwise only
+    net = net[:2]
+    x = torch.randn(2, 4, 16, 16, requires_grad=True)
+    ref = torch.nn.functional.conv2d(net[0](x), net[1].weight, net[1].bias, padding=3, groups=8)
+    torch.testing.assert_close(net(x), ref)  # fp32: unchanged
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = net(x)
+        mid = net[0](x)
+    assert mid.dtype == torch.bfloat16 and out.dtype == torch.float32  # the depthwise one in fp32
+    out.sum().backward()
+    assert net[1].weight.grad is not None and x.grad is not None
+    convnext = timm.create_model("convnext_atto", pretrained=False, features_only=True)
+    assert depthwise_fp32_on_cpu(convnext) > 0  # timm's depthwise convolutions are found too
+
+
+def test_networks_are_built_with_fp32_depthwise_convolutions():
+    from ivf.models import load
+    from ivf.nn.blocks import CPUDepthwiseConv2d
+
+    model = load("ivf", size="small", random_weights=True, settings=("corr.backbone=convnext_atto",))
+    assert any(type(m) is CPUDepthwiseConv2d for m in model.modules())

@@ -18,6 +18,7 @@ def build_network(name: str, checkpoint: str | Path | None = None, device: str =
     """
     from ivf.models import arch_family
     from ivf.models.checkpoint import load_into, read_checkpoint
+    from ivf.nn.blocks import depthwise_fp32_on_cpu
 
     state, cfg = None, None
     if checkpoint is not None:
@@ -30,6 +31,7 @@ def build_network(name: str, checkpoint: str | Path | None = None, device: str =
         state = ckpt
     cfg = cfg if cfg is not None else make_config(name, size, **overrides)
     model = model_from_config(name, apply_settings(cfg, settings))
+    depthwise_fp32_on_cpu(model)  # faster bf16 CPU training; no change in fp32 or on CUDA
     if state is not None:
         load_into(model, state)
         model.weights_source = str(checkpoint)

@@ -146,3 +146,30 @@ class Hourglass(nn.Module):
         conv1 = self.agg_1(torch.cat((self.conv2_up(conv2), conv1), 1))
         conv1 = self.feature_att_up_8(conv1, f8)
         return self.conv1_up(conv1)  # B,out,D,h,w
+
+
+class CPUDepthwiseConv2d(nn.Conv2d):
+    """A large-kernel depthwise Conv2d that runs in fp32 under CPU autocast, elsewhere as it is.
+
+    oneDNN's bf16 backward of ConvNeXt's 7x7 depthwise convolutions is slower than its fp32 one (first stage:
+    158 ms bf16 vs 38 ms fp32 per training step of ivf small; `torch.profiler`, 1 thread), so a bf16 CPU
+    training step is faster with these in fp32; MobileNet's 3x3 ones are not (benchmarks/train_step.py
+    --depthwise both)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+            with torch.autocast("cpu", enabled=False):
+                return super().forward(x.float())
+        return super().forward(x)
+
+
+def depthwise_fp32_on_cpu(model: nn.Module, min_kernel: int = 5) -> int:
+    """Turn every depthwise nn.Conv2d of `model` (timm's included) with a kernel of at least `min_kernel` into a
+    CPUDepthwiseConv2d in place: same parameters and state-dict keys; returns how many."""
+    n = 0
+    for m in model.modules():
+        if (type(m) is nn.Conv2d and m.groups > 1 and m.groups == m.in_channels
+                and min(m.kernel_size) >= min_kernel):
+            m.__class__ = CPUDepthwiseConv2d
+            n += 1
+    return n
