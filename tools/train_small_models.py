@@ -30,6 +30,7 @@ import csv
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 CORPUS = ["--count", "20000", "--height", "235", "--width", "304", "--first-seed", "0"]
@@ -105,7 +106,8 @@ def train_round_robin(runs: dict[str, Path], steps: int, chunk: int, base: list[
         target = min(steps, (done[m] // chunk + 1) * chunk)
         own = run_args.get(m, ["--model", m])
         cmd = base + own + ["--out", str(runs[m]), "--resume", "--stop-at", str(target)] + recipe_of(steps)
-        print(f"[{Path(sys.argv[0]).stem}] {m}: step {done[m]} -> {target} of {steps} ({runs[m].name})", flush=True)
+        print(f"[{Path(sys.argv[0]).stem} {time.strftime('%Y-%m-%d %H:%M:%S')}] {m}: step {done[m]} -> {target} "
+              f"of {steps} ({runs[m].name})", flush=True)
         if subprocess.run(cmd).returncode != 0:
             return 1
         if synth is not None:
