@@ -28,7 +28,10 @@ import urllib.request
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-CLICK = ("(()=>{const b=[...document.querySelectorAll('button')].find(b=>b.innerText.trim()===%s);"
+# a tab's own button first (Gradio also renders each tab label as a hidden-away copy for its overflow menu),
+# else the first visible button with this label
+CLICK = ("(()=>{const c=[...document.querySelectorAll('button')].filter(b=>b.innerText.trim()===%s);"
+         "const b=c.find(b=>b.getAttribute('role')==='tab')||c.find(b=>b.offsetParent!==null);"
          "if(!b) return 'no such button'; b.click(); return 'clicked'})()")
 CLICK_RUN = CLICK % "'Run'"
 PAGE_TEXT = "document.body ? document.body.innerText : ''"
