@@ -131,6 +131,8 @@ async def shoot(url: str, out: Path, args) -> dict:
             await asyncio.sleep(3)  # let the preview (demo.load) fill the left image
             if not args.no_run:
                 for attempt in ("run", "cached") if args.rerun else ("run",):
+                    if attempt == "cached":
+                        await asyncio.sleep(args.rerun_after)
                     info[f"{attempt}_click"] = await evaluate(CLICK_RUN)
                     info[attempt] = await _watch_run(evaluate, args.timeout)
                 info["run_s"] = info["run"]["done_s"]
@@ -195,6 +197,8 @@ def main(argv=None) -> int:
     ap.add_argument("--app-args", default="", help="extra `ivf app` options")
     ap.add_argument("--viser", action="store_true", help="after the run, shoot the viser view (its own URL)")
     ap.add_argument("--rerun", action="store_true", help="press Run a second time (a cached re-run) and time it")
+    ap.add_argument("--rerun-after", type=float, default=0.0, metavar="S",
+                    help="seconds to wait after the first run's 'done' before pressing Run again (default 0)")
     ap.add_argument("--warmup", action="store_true", help="one run through the API first (k = 2): time a warm run")
     ap.add_argument("--click-after", action="append", default=[], metavar="LABEL",
                     help="after the run, click the button or tab with this label (repeatable, in order)")
