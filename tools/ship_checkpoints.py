@@ -2,7 +2,7 @@
 
     .venv/bin/python tools/ship_checkpoints.py --root RUNS --eval out/eval_small.json \
         [--synth-eval out/eval_synthval.json] [--models ivf,igev,mc] [--run ivf=RUNS/ivf_small_long] \
-        [--step 20000]
+        [--step 20000] [--dest assets/checkpoints/milestones]
 
 Each model's run is ROOT/<model>_small unless --run names another (e.g. ivf's longer run). The weights are the
 run's latest model.pt, or with --step N the milestone copy model_stepNNNNNN.pt that the trainer kept (the run
@@ -60,6 +60,12 @@ def data_source(spec: str, root: Path) -> str:
             f"--count {n} --height {cfg['height']} --width {cfg['width']} --first-seed {first}`")
 
 
+def portable_data(spec: str) -> str:
+    """A training data spec without this machine's paths: `corpus:/any/where/corpus_X` -> `corpus:RUNS/corpus_X`."""
+    kind, sep, path = spec.partition(":")
+    return f"{kind}:{RUNS}/{Path(path).name}" if sep and Path(path).is_absolute() else spec
+
+
 def history_text(history: list[dict]) -> str:
     """The trainer's record of recipe changes made when the run was resumed, in words."""
     if not history:
@@ -84,9 +90,13 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
         "| field | value |", "|---|---|",
         f"| architecture | `{name}`, size `small` ({params / 1e6:.2f} M parameters) |",
         f"| data | `{meta.get('data')}`: {data_source(str(meta.get('data')), root)} (the same samples, in the "
-        "same order, for ivf, igev and mc), IGEV's spatial/photometric augmentation + asymmetric degradation "
-        "of the right view (k ~ U(1, 8) bilinear, grey with p = 0.5; no blur/noise/JPEG), defaults of "
-        "`ivf.data.augment.AugmentConfig` |",
+        "same order, for every model trained with it), IGEV's spatial/photometric augmentation"
+        + (" + asymmetric degradation of the right view (k ~ U(1, 8) bilinear, grey with p = 0.5; no "
+           "blur/noise/JPEG)" if meta.get("degrade_right", True) else ", **no** degradation of the right view "
+           "(symmetric training: the paper's protocol for its baselines)")
+        + ", defaults of `ivf.data.augment.AugmentConfig` |",
+        f"| model settings | {', '.join(f'`{x}`' for x in meta.get('settings') or []) or 'the size defaults'}; "
+        f"BatchNorm2d {meta.get('batchnorm', 'as the trainer chose')} |",
         f"| steps | {meta.get('steps')} of a {int(meta.get('schedule_steps', 10000)):,}-step OneCycle schedule "
         f"({meta.get('samples_seen')} samples) |",
         f"| recipe changes on resume | {history_text(meta.get('history') or [])} |",
@@ -102,8 +112,10 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
         f"| code | commit {meta.get('commit')} |",
         "| stored | fp16 weights (loaded as fp32) |", "",
         "## EPE / D1 on ../shared/data/stereo (23 real and synthetic scenes, evaluation only)", "",
-        f"Right view downsampled by k (bilinear) and grey; mean over scenes. Command: `{EVAL_CMD}`", "",
-        *table(name, summary), "",
+        *([f"Right view downsampled by k (bilinear) and grey; mean over scenes. Command: `{EVAL_CMD}`", "",
+           *table(name, summary)] if summary else
+          ["Not measured for this copy: it is a milestone of a run still training, and the real scenes are "
+           "measured once, for the final report."]), "",
     ]
     if synth:
         lines += ["## EPE / D1 on 48 held-out synthetic scenes (training distribution, unseen seeds)", "",
@@ -138,6 +150,9 @@ def main() -> int:
     ap.add_argument("--models", default="ivf,igev,mc")
     ap.add_argument("--run", action="append", default=[], metavar="MODEL=DIR",
                     help="take MODEL's weights from DIR instead of ROOT/MODEL_small (repeatable)")
+    ap.add_argument("--dest", type=Path, default=DEST,
+                    help="where the fp16 weights and cards go (default assets/checkpoints: the shipped ones; e.g. "
+                         "assets/checkpoints/milestones to keep a milestone of a long run without shipping it)")
     ap.add_argument("--step", type=int, default=None,
                     help="ship the milestone weights model_stepNNNNNN.pt kept at this step instead of model.pt")
     args = ap.parse_args()
@@ -147,7 +162,8 @@ def main() -> int:
 
     summary = json.loads(args.eval.read_text())["summary"] if args.eval else []
     synth = json.loads(args.synth_eval.read_text())["summary"] if args.synth_eval else None
-    DEST.mkdir(parents=True, exist_ok=True)
+    dest = args.dest
+    dest.mkdir(parents=True, exist_ok=True)
     for name in args.models.split(","):
         run = Path(runs[name]) if name in runs else args.root / f"{name}_small"
         src = run / ("model.pt" if args.step is None else f"model_step{args.step:06d}.pt")
@@ -155,18 +171,20 @@ def main() -> int:
             print(f"skip {name}: no {src}", file=sys.stderr)
             continue
         obj = torch.load(src, map_location="cpu", weights_only=True)
-        obj["meta"]["data"] = str(obj["meta"].get("data", "")).replace(str(args.root.resolve()), RUNS).replace(
-            str(args.root), RUNS)
+        spec = str(obj["meta"].get("data", ""))
+        kind, _, where = spec.partition(":")  # the corpus folder's parent stands for RUNS in the card
+        data_root = Path(where).parent if Path(where).is_absolute() else args.root
+        obj["meta"]["data"] = portable_data(spec)
         obj["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in obj["state_dict"].items()}
         # default inference iterations = the training iterations (8), as the app and the cards' tables use
         obj["config"]["valid_iters"] = int(obj["meta"].get("iters", obj["config"]["valid_iters"]))
         stem = checkpoint_stem(name)  # mc+a -> mca (no "+" in file names)
-        atomic_torch_save(obj, DEST / f"{stem}_small.pt")
+        atomic_torch_save(obj, dest / f"{stem}_small.pt")
         params = sum(v.numel() for k, v in obj["state_dict"].items()
                      if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
-        (DEST / f"{stem}_small.md").write_text(card(name, obj["meta"], last_rows(run / "train_log.csv", upto=args.step),
-                                                    summary, params, synth, args.root))
-        print(f"shipped {name}: step {obj['meta'].get('steps')} -> {DEST / (stem + '_small.pt')}")
+        (dest / f"{stem}_small.md").write_text(card(name, obj["meta"], last_rows(run / "train_log.csv", upto=args.step),
+                                                    summary, params, synth, data_root))
+        print(f"shipped {name}: step {obj['meta'].get('steps')} -> {dest / (stem + '_small.pt')}")
     return 0
 
 

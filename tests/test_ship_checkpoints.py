@@ -1,0 +1,27 @@
+"""tools/ship_checkpoints.py: committed cards name no machine path and say what a run was trained on."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+import ship_checkpoints as ship  # noqa: E402
+
+
+def test_data_specs_lose_the_machine_path():
+    assert ship.portable_data("corpus:/some/machine/runs/corpus_235x304") == "corpus:RUNS/corpus_235x304"
+    assert ship.portable_data("synthetic") == "synthetic"
+    assert ship.portable_data("corpus:RUNS/corpus_235x304") == "corpus:RUNS/corpus_235x304"
+
+
+def test_a_milestone_card_of_a_symmetric_run():
+    meta = {"data": "synthetic", "steps": 2000, "schedule_steps": 30000, "batch": 4, "crop": [192, 256],
+            "iters": 8, "lr": 4e-4, "precision": "bf16", "seed": 0, "degrade_right": False,
+            "settings": [], "batchnorm": "frozen"}
+    text = ship.card("igev", meta, [{"loss": "1.0", "epe": "2.0"}], [], 1_000_000)
+    assert "**no** degradation of the right view" in text and "BatchNorm2d frozen" in text
+    assert "Not measured for this copy" in text and "| sgbm |" not in text
+    text = ship.card("ivf", {**meta, "degrade_right": True, "settings": ["corr.backbone=convnext_atto"]},
+                     [], [{"model": "ivf", "factor": 1.0, "epe": 3.0, "d1": 20.0}], 1_000_000)
+    assert "asymmetric degradation of the right view" in text and "`corr.backbone=convnext_atto`" in text
+    assert "| ivf | 3.00 / 20.0 |" in text
