@@ -205,6 +205,29 @@ def release_dropped_recordings() -> None:
     rerun_bindings.flush_and_cleanup_orphaned_recordings()
 
 
+def set_sinks_with_blueprint(rec, sinks: list, blueprint) -> None:
+    """`rec.set_sinks(*sinks, default_blueprint=blueprint)` without the SDK's leak: its helper logs the blueprint
+    into an in-memory blueprint stream that it never disconnects, so every recording leaves two threads behind
+    for good (rerun-sdk 0.41; `release_dropped_recordings` cannot free them). Here that stream is made the same
+    way and disconnected once the sinks hold the blueprint. Falls back to the public call if these SDK
+    internals change."""
+    try:
+        import rerun_bindings
+
+        stream = rr.RecordingStream._from_native(rerun_bindings.new_blueprint(
+            application_id=APPLICATION_ID, make_default=False, make_thread_default=False, default_enabled=True))
+        stream.set_time("blueprint", sequence=0)
+        blueprint.to_blueprint()._log_to_stream(stream)
+        storage = stream.memory_recording().storage
+    except (AttributeError, TypeError, ImportError):
+        rec.set_sinks(*sinks, default_blueprint=blueprint)
+        return
+    try:
+        rerun_bindings.set_sinks(list(sinks), default_blueprint=storage, recording=rec.to_native())
+    finally:
+        stream.disconnect()
+
+
 def _sinks(rrd_path: Path, viewer_url: str | None) -> list:
     sinks = [rr.FileSink(str(rrd_path))]
     if viewer_url:
@@ -222,7 +245,7 @@ class _Stream:
             self.viewer_error = f"no Rerun viewer at {viewer_url}: this run goes to its .rrd file only"
             viewer_url = None
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
-        self.rec.set_sinks(*_sinks(rrd_path, viewer_url), default_blueprint=blueprint)
+        set_sinks_with_blueprint(self.rec, _sinks(rrd_path, viewer_url), blueprint)
         self._closed = False
 
     def flush(self) -> None:

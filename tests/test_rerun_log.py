@@ -229,8 +229,9 @@ def test_confidence_is_logged_beside_the_disparity(tmp_path):
 
 
 def test_dropped_recordings_are_released(tmp_path):
-    """The SDK keeps a dropped recording's two threads (batcher, stream) until told to clean up; the blueprint's
-    own in-memory stream it keeps regardless (2 threads per recording: the rest of rerun-io/rerun#2116)."""
+    """The SDK keeps a dropped recording's two threads (batcher, stream) until told to clean up, and the
+    in-memory stream its set_sinks(default_blueprint=...) makes for good (ivf.rerun_log.set_sinks_with_blueprint
+    disconnects that one)."""
     import gc
     import os
 
@@ -249,4 +250,4 @@ def test_dropped_recordings_are_released(tmp_path):
         del log
     gc.collect()
     release_dropped_recordings()
-    assert threads() - before <= 2 * 3  # 4 per recording without the release
+    assert threads() - before <= 1  # 4 per recording without either fix, 2 with the release alone
