@@ -14,29 +14,26 @@ if TYPE_CHECKING:  # app.session imports this module
 
 def nbytes(obj: Any, depth: int = 0, seen: set | None = None) -> int:
     """Bytes of the numpy arrays / torch tensors inside obj (lists, dicts, dataclasses), each buffer counted once
-    (a Prediction's trace is the same list as its result's records; a view shares its base's memory)."""
+    (a result's records and its Prediction's trace hold the same tensors; a view shares its base's memory)."""
     seen = set() if seen is None else seen
     if depth > 6 or obj is None:
         return 0
     if isinstance(obj, np.ndarray):
         base = obj if obj.base is None else obj.base
-        key = ("np", id(base))
-        size = getattr(base, "nbytes", obj.nbytes)
+        key, size = ("np", id(base)), getattr(base, "nbytes", obj.nbytes)
     elif hasattr(obj, "untyped_storage"):  # a torch tensor
         storage = obj.untyped_storage()
         key, size = ("torch", storage.data_ptr()), storage.nbytes()
-    elif isinstance(obj, dict):
-        return sum(nbytes(v, depth + 1, seen) for v in obj.values())
-    elif isinstance(obj, (list, tuple)):
-        key, size = ("list", id(obj)), 0
-        if key in seen:
-            return 0
-        seen.add(key)
-        return sum(nbytes(v, depth + 1, seen) for v in obj)
-    elif hasattr(obj, "__dataclass_fields__"):
-        return sum(nbytes(getattr(obj, f), depth + 1, seen) for f in obj.__dataclass_fields__)
     else:
-        return 0
+        if isinstance(obj, dict):
+            items = obj.values()
+        elif isinstance(obj, (list, tuple)):
+            items = obj
+        elif hasattr(obj, "__dataclass_fields__"):
+            items = [getattr(obj, f) for f in obj.__dataclass_fields__]
+        else:
+            return 0
+        return sum(nbytes(v, depth + 1, seen) for v in items)
     if key in seen:
         return 0
     seen.add(key)

@@ -10,7 +10,7 @@ import numpy as np
 from app import loading
 from app.page import SOURCE_UPLOAD, Page
 from app.probe import ProbeResult, probe_figure, probe_run
-from app.run import pushed, run_stream
+from app.run import pushed, pushed_run, run_stream
 from app.samples import Sample, by_name, default_sample
 from app.session import Pair, RunSettings, Session
 from app.sinks import METRIC_COLUMNS
@@ -157,7 +157,7 @@ class Events:
         r = self.request(values)
         pair = self.pair(r)
         settings = r.settings()
-        for u in pushed(run_stream(self.session, pair, settings)):
+        for u in pushed_run(run_stream(self.session, pair, settings)):
             warn = "".join(f"\n> ⚠️ {w}" for w in u.warnings)
             elapsed = "" if u.done else f" ({u.elapsed_s:.1f} s)"
             out = {"status": f"**{u.status}**{elapsed}{warn}"}
@@ -184,9 +184,8 @@ class Events:
                 "probe_text": f"{p.x}, {p.y}"}
 
     def _probe_moved(self, u) -> bool:
-        """Whether a run shown again has its probe at another pixel than its first showing."""
-        shown = self.session.run(u.run_id).final.probe
-        return u.probe is not None and (shown is None or (shown.x, shown.y) != (u.probe.x, u.probe.y))
+        """Whether a run shown again has a probe of its own (app.run._shown_again keeps the first one unmoved)."""
+        return u.probe is not None and u.probe is not self.session.run(u.run_id).final.probe
 
     def probe(self, values: dict, xy: tuple[int, int] | None = None) -> dict:
         """The probe at a clicked pixel (xy) or at the typed one, from the run's cache."""

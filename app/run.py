@@ -4,10 +4,10 @@ viser scene, the downloadable files).
 
     prepare(pair, settings)            degradation, I_R↑, I_L', calibration, pair checks — once per run
     model_steps(session, prep, name)   ("iter" | "replay", IterationRecord)* then ("result", (ModelResult, cached))
-    finish(...)  -> Published          disparity, error, confidence, cloud and metrics row of one model
-    Publisher.publish(published)       → PageSink, RerunSink, ViserSink, FileSink
+    finish(...)  -> Published          error, confidence and metrics row of one model (the cloud: background)
+    Publisher.publish(published)       → PageSink at once; RerunSink, ViserSink, FileSink on a background thread
     run_stream(session, pair, settings) -> Iterator[RunUpdate]   the whole Run, for the page and tests
-    pushed(updates)                    the same stream produced on its own thread (what the page consumes)
+    pushed_run(updates)                the same stream produced on its own thread (what the page consumes)
 """
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ import queue
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
-from typing import Any, Iterator
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -203,9 +203,9 @@ def _stream_model(session, state: RunState, prep: Prepared, pub: Publisher, page
     for kind, obj in model_steps(session, state.pair, prep, settings, name):
         if kind == "replay":  # a cached result: its iterations go to the recording only, flushed once
             rec, epe = obj
-            pub.iteration(name, rec, epe if epe is not None else [], live=False)
+            pub.iteration(name, rec, epe, live=False)
         elif kind == "iter":
-            pub.iteration(name, obj, epes)  # its branch EPEs are appended to epes off the page's path
+            pub.iteration(name, obj, collect=epes)  # its branch EPEs are appended to epes off the page's path
             if time.perf_counter() - last >= STREAM_EVERY_S:
                 last = time.perf_counter()
                 page.preview(name, obj)
@@ -224,9 +224,8 @@ def _stream_model(session, state: RunState, prep: Prepared, pub: Publisher, page
 
 def _shown_again(session: Session, state: RunState, probe_xy: tuple[int, int], t0: float) -> RunUpdate:
     """The final update of an earlier run with the same pair and settings: its gallery, table, files and
-    recording as they are, its rows marked cached, the probe at this request's pixel."""
-    from dataclasses import replace
-
+    recording as they are, its rows marked cached, the probe at this request's pixel (the same object when it
+    did not move)."""
     from app.probe import probe_state
 
     final = state.final
@@ -303,10 +302,11 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
         trim_memory()
 
 
-def pushed(updates: Iterator[RunUpdate]) -> Iterator[RunUpdate]:
-    """Produce `updates` on a thread of their own and yield them as they come, the newest only when several
-    are waiting (its gallery marked changed if any skipped one changed it; done and model_done updates are
-    never skipped).
+def pushed(updates: Iterator, *, keep: Callable[[Any], bool] = lambda u: u.done,
+           merge: Callable[[Any, Any], Any] | None = None) -> Iterator:
+    """Produce `updates` on a thread of their own and yield them as they come, only the newest when several are
+    waiting — except those `keep(u)` says must be shown; `merge(skipped, next)` gives the update shown in place
+    of a skipped one and the next (default: the next as it is).
 
     A web page pulls a generator: the next step (e.g. starting the next model) would wait until the page has
     fetched the previous update. Here the run goes on while the page catches up. Closing this generator (the
@@ -334,7 +334,7 @@ def pushed(updates: Iterator[RunUpdate]) -> Iterator[RunUpdate]:
             batch = [q.get()]
             while not q.empty():
                 batch.append(q.get_nowait())
-            for kind, obj in _coalesced(batch):
+            for kind, obj in _coalesced(batch, keep, merge):
                 if kind == "error":
                     raise obj
                 if kind == "end":
@@ -344,19 +344,23 @@ def pushed(updates: Iterator[RunUpdate]) -> Iterator[RunUpdate]:
         stop.set()
 
 
-def _coalesced(batch: list[tuple[str, Any]]) -> list[tuple[str, Any]]:
-    """Drop the streamed updates that a later one in the same batch supersedes (iterations, statuses)."""
-    from dataclasses import replace
-
+def _coalesced(batch: list[tuple[str, Any]], keep, merge) -> list[tuple[str, Any]]:
+    """The batch without the updates a later one in it supersedes (folded into that one by `merge`)."""
     out: list[tuple[str, Any]] = []
-    changed = False
+    carry = None
     for i, (kind, u) in enumerate(batch):
-        later = i + 1 < len(batch) and batch[i + 1][0] == "update"
-        # RunUpdate or app.sweep.SweepUpdate (cumulative rows, no gallery, no stages)
-        if kind == "update" and later and not (u.done or getattr(u, "stage", "") == "model_done"):
-            changed |= getattr(u, "gallery_changed", False)
+        if kind == "update" and i + 1 < len(batch) and batch[i + 1][0] == "update" and not keep(u):
+            carry = u if carry is None or merge is None else merge(carry, u)
             continue
-        if kind == "update" and changed:
-            u, changed = replace(u, gallery_changed=True), False
+        if kind == "update" and carry is not None and merge is not None:
+            u = merge(carry, u)
+        carry = None
         out.append((kind, u))
     return out
+
+
+def pushed_run(updates: Iterator[RunUpdate]) -> Iterator[RunUpdate]:
+    """`pushed` for a Run: a finished model or run is always shown; a skipped update's new gallery is sent with
+    the next one shown."""
+    return pushed(updates, keep=lambda u: u.done or u.stage == "model_done",
+                  merge=lambda skipped, u: replace(u, gallery_changed=u.gallery_changed or skipped.gallery_changed))

@@ -13,7 +13,7 @@ import time
 import uuid
 from collections import OrderedDict
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -103,8 +103,6 @@ class Pair:
     def given_spec(self) -> Degradation:
         """The degradation the right view already has relative to the left (k from the sizes; grey only counts
         when the left view is in colour: a grey camera pair such as ETH3D's is symmetric)."""
-        from dataclasses import replace
-
         from ivf.degradation import infer_degradation
 
         spec = infer_degradation(self.left.shape[:2], self.right)
@@ -140,10 +138,8 @@ class ModelResult:
     def light(self) -> "ModelResult":
         """This result without its trace (what a kept run needs to answer pixel clicks: the disparity, the
         volumes and the case volumes; the trace, most of a network's bytes, stays in the result cache only)."""
-        from dataclasses import replace
-
         pred = self.prediction
-        if pred is not None and getattr(pred, "trace", None) is not None:
+        if pred is not None and pred.trace is not None:
             pred = replace(pred, trace=None)
         return replace(self, records=[], prediction=pred)
 
@@ -366,8 +362,6 @@ class Session:
 
     def run_key(self, pair: Pair, settings: RunSettings) -> tuple:
         """What decides a run's outputs: the pair, every setting but the probe pixel, each model's weights."""
-        from dataclasses import replace
-
         s = replace(settings, probe=None, models=settings.ordered_models())
         return (pair.key, s, tuple(str(self.checkpoint_for(m)) for m in s.models), self.precision)
 

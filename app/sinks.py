@@ -311,14 +311,14 @@ class Publisher:
         row = metrics_row(result.model, result, gt, self.state.settings.iters, cached)
         return Published(result.model, result, cached, err, conf, row)
 
-    def iteration(self, model: str, record, epe, *, live: bool = True) -> None:
-        """An iteration into the recording (live: flushed to the viewer at once). epe: its branch EPEs, or a
-        list to append them to once computed (off the page's path) when the pair has GT."""
+    def iteration(self, model: str, record, epe: dict | None = None, *, collect: list | None = None,
+                  live: bool = True) -> None:
+        """An iteration into the recording (live: flushed to the viewer at once), with its branch EPEs: `epe`, or
+        computed off the page's path when None (and appended to `collect` when given)."""
         def work() -> None:
-            found = epe
-            if isinstance(epe, list):
-                found = _branch_epe(record, self.state.pair.gt)
-                epe.append(found)
+            found = epe if epe is not None else _branch_epe(record, self.state.pair.gt)
+            if collect is not None:
+                collect.append(found)
             self.rerun.iteration(model, record, found, flush=live)
 
         self._later(work)

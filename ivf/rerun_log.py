@@ -211,6 +211,7 @@ def set_sinks_with_blueprint(rec, sinks: list, blueprint) -> None:
     for good (rerun-sdk 0.41; `release_dropped_recordings` cannot free them). Here that stream is made the same
     way and disconnected once the sinks hold the blueprint. Falls back to the public call if these SDK
     internals change."""
+    stream = None
     try:
         import rerun_bindings
 
@@ -220,6 +221,8 @@ def set_sinks_with_blueprint(rec, sinks: list, blueprint) -> None:
         blueprint.to_blueprint()._log_to_stream(stream)
         storage = stream.memory_recording().storage
     except (AttributeError, TypeError, ImportError):
+        if stream is not None:
+            stream.disconnect()
         rec.set_sinks(*sinks, default_blueprint=blueprint)
         return
     try:

@@ -661,18 +661,18 @@ def test_a_pushed_run_goes_on_while_the_page_is_slow_and_skips_only_superseded_u
 
     direct = list(app_run.run_stream(session, tiny_pair(), settings(factor=3.0)))
     pulled = []
-    for u in app_run.pushed(app_run.run_stream(session, tiny_pair(), settings())):
+    for u in app_run.pushed_run(app_run.run_stream(session, tiny_pair(), settings())):
         pulled.append(u)
         time.sleep(0.2)  # a page that takes its time to fetch each update
     assert pulled[-1].done and pulled[-1].metrics and len(pulled) < len(direct)
     assert [u.model for u in pulled if u.stage == "model_done"] == ["sgbm", "ivf"]  # never skipped
     assert all(u.gallery_changed for u in pulled if u.stage == "model_done")
     with pytest.raises(UserError, match="outside"):  # errors of the run reach the page
-        list(app_run.pushed(app_run.run_stream(session, tiny_pair(), settings(probe=(W + 5, 0)))))
+        list(app_run.pushed_run(app_run.run_stream(session, tiny_pair(), settings(probe=(W + 5, 0)))))
 
 
 def test_closing_a_pushed_run_stops_it_and_frees_the_server(session):
-    stream = app_run.pushed(app_run.run_stream(session, tiny_pair(), settings(iters=20)))
+    stream = app_run.pushed_run(app_run.run_stream(session, tiny_pair(), settings(iters=20)))
     next(stream)
     stream.close()  # the page went away
     with session.heavy(timeout_s=10):  # the producer stopped and released the lock

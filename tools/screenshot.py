@@ -178,7 +178,7 @@ async def _watch_run(evaluate, timeout_s: float, poll_s: float = 0.1) -> dict:
                 server = re.search(r"\(([0-9.]+) s\)", line)  # the server's own elapsed time in the status
                 if server:
                     seen[key.replace("_s", "_server_s")] = float(server.group(1))
-        if ("done in" in text and DONE.findall(text) != old_done) or "Error" in text:
+        if DONE.findall(text) != old_done or "Error" in text:
             break
         await asyncio.sleep(poll_s)
     seen["done_s"] = round(time.monotonic() - t0, 2)
