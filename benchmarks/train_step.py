@@ -67,6 +67,9 @@ def main() -> None:
     ap.add_argument("--depthwise", default="fp32", choices=["fp32", "bf16", "both"],
                     help="depthwise convolutions in fp32 under bf16 autocast (the library's default), in bf16 "
                          "(plain autocast), or both side by side")
+    ap.add_argument("--profile", action="store_true",
+                    help="after the timing, profile one step of each model (torch.profiler) and print its costliest "
+                         "convolutions by input shape")
     ap.add_argument("--models", default="ivf:small,ivf:small:corr.backbone=convnext_atto,igev:small,mc:small,"
                                         "igev:full")
     args = ap.parse_args()
@@ -98,6 +101,22 @@ def main() -> None:
         ratio = f"{med / ref:.2f}" if ref else "-"
         print(f"{name + ':' + size:<40}{steps[(name, size)][1] / 1e6:>9.2f}M{med:>10.2f}{min(ts):>8.2f}"
               f"{max(ts):>8.2f}{ratio:>14}")
+    if args.profile:
+        for (name, size), (step, _) in steps.items():
+            profile_step(f"{name}:{size}", step)
+
+
+def profile_step(label: str, step, top: int = 6) -> None:
+    """One step under torch.profiler: its costliest convolution calls (forward and backward) by input shape."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        step()
+    events = [e for e in prof.key_averages(group_by_input_shape=True)
+              if e.key in ("aten::convolution_backward", "aten::mkldnn_convolution")]
+    print(f"\n{label}: costliest convolutions of one step (self CPU ms, calls, input shapes)")
+    for e in sorted(events, key=lambda e: -e.self_cpu_time_total)[:top]:
+        print(f"  {e.key:28s} {e.self_cpu_time_total / 1e3:8.1f} ms  x{e.count:<3d} {str(e.input_shapes)[:90]}")
 
 
 if __name__ == "__main__":

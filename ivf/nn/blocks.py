@@ -152,9 +152,9 @@ class CPUDepthwiseConv2d(nn.Conv2d):
     """A large-kernel depthwise Conv2d that runs in fp32 under CPU autocast, elsewhere as it is.
 
     oneDNN's bf16 backward of ConvNeXt's 7x7 depthwise convolutions is slower than its fp32 one (first stage:
-    158 ms bf16 vs 38 ms fp32 per training step of ivf small; `torch.profiler`, 1 thread), so a bf16 CPU
-    training step is faster with these in fp32; MobileNet's 3x3 ones are not (benchmarks/train_step.py
-    --depthwise both)."""
+    98.6 ms bf16 vs 33.6 ms fp32 per training step of ivf small, 1 thread: benchmarks/train_step.py
+    --depthwise both --profile), so a bf16 CPU training step is faster with these in fp32; MobileNet's 3x3
+    ones are not."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
