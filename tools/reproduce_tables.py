@@ -8,9 +8,11 @@ correlation extractor, batch 4, 192x256, 8 iterations, bf16) from the same seed 
 same order, differing only in the `--set` of its row; runs live in RUNS/reproduce/<table>/<row> and advance
 round-robin in 250-step chunks (resumable: rerun the command; a longer --steps needs a new --folder, since
 each run's OneCycle schedule spans its --steps). Each finished run is scored at k = 4, right view grey, its
-own iterations, on the 48 held-out synthetic scenes (RUNS/synthval_235x304) and on ../shared/data/stereo —
+own iterations, on the 48 held-out synthetic scenes (RUNS/synthval_235x304), on the 48 held-out realistic
+ones (`--style real`, RUNS/synthreal_235x304) and on ../shared/data/stereo —
 the real scenes are measured for the report only, never to choose anything. The paper's own numbers are not
-in our notes (../shared/DESIGN.md names the tables, not their values): the column says so.
+in our notes (../shared/DESIGN.md names the tables, not their values): the column says so. Rows that build
+the same network (each table's default row) share one run.
 """
 from __future__ import annotations
 
@@ -20,8 +22,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+from recipe_ablation import REAL_SYNTH
 from train_recipe2 import RECIPE
 from train_small_models import CORPUS, SYNTH, current_step, train_round_robin
+
+from ivf.models.configs import make_config
+from ivf.models.settings import apply_settings
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "stereo"
 BASE = ["--model", "ivf", "--set", "corr.backbone=convnext_atto"]
@@ -51,6 +57,18 @@ def run_args(table: str, row: str) -> list[str]:
     return BASE + [a for s in sets for a in ("--set", s)] + RECIPE
 
 
+def run_folders(root: Path, tables: list[str]) -> dict[str, Path]:
+    """"table/row" -> its run folder. Rows that build the default network (each table's * row) share
+    RUNS/reproduce/default, whichever tables are asked for: it is trained once, not three times."""
+    default = apply_settings(make_config("ivf", "small"), [BASE[-1]])
+    folders = {}
+    for t in tables:
+        for r, (_, sets) in TABLES[t][1].items():
+            same = apply_settings(default, sets) == default
+            folders[f"{t}/{r}"] = root / "reproduce" / ("default" if same else f"{t}/{r}")
+    return folders
+
+
 def recipe(steps: int) -> list[str]:
     return ["--size", "small", "--steps", str(steps), "--batch", "4", "--crop", "192", "256", "--iters", "8",
             "--seed", "0", "--ckpt-every", "250", "--keep-at", str(steps), "--workers", "1", "--no-progress",
@@ -77,14 +95,17 @@ def _cell(path: Path) -> str:
 
 def report(root: Path, tables: list[str], steps: int) -> str:
     out = []
+    folders = run_folders(root, tables)
     for t in tables:
         what, rows = TABLES[t]
         out += [f"**{t}** ({what}; k = 4 grey; EPE px / D1 %; * = the default)", "",
-                "| row | steps | held-out synthetic (48) | shared real scenes (23) | paper |", "|---|---|---|---|---|"]
+                "| row | steps | held-out synthetic (48) | held-out realistic synthetic (48) | shared real scenes "
+                "(23) | paper |", "|---|---|---|---|---|---|"]
         for r, (label, _) in rows.items():
-            run = root / "reproduce" / t / r
+            run = folders[f"{t}/{r}"]
             out.append(f"| {label} | {current_step(run)}/{steps} | {_cell(run / 'score_synth48.json')} | "
-                       f"{_cell(run / 'score_real.json')} | not in our notes |")
+                       f"{_cell(run / 'score_synthreal48.json')} | {_cell(run / 'score_real.json')} | "
+                       "not in our notes |")
         out.append("")
     return "\n".join(out)
 
@@ -104,17 +125,21 @@ def main() -> int:
         ap.error(f"--tables: choose from {', '.join(TABLES)}")
     if not args.report:
         corpus, synth = args.root / "corpus_235x304", args.root / "synthval_235x304"
+        synthreal = args.root / "synthreal_235x304"
         gen = [sys.executable, "-m", "ivf.data.corpus", "--workers", str(args.threads), "--out"]
-        for cmd in (gen + [str(corpus)] + CORPUS, gen + [str(synth)] + SYNTH):
+        for cmd in (gen + [str(corpus)] + CORPUS, gen + [str(synth)] + SYNTH, gen + [str(synthreal)] + REAL_SYNTH):
             if subprocess.run(cmd).returncode != 0:
                 return 1
-        runs = {f"{t}/{r}": args.root / "reproduce" / t / r for t in tables for r in TABLES[t][1]}
+        keys = {}  # one run per distinct network: its first "table/row"
+        for key, folder in run_folders(args.root, tables).items():
+            keys.setdefault(folder, key)
+        runs = {key: folder for folder, key in keys.items()}
         own = {key: run_args(*key.split("/")) for key in runs}
         base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads), "--data", f"corpus:{corpus}"]
         if train_round_robin(runs, args.steps, args.chunk, base, run_args=own, recipe_of=recipe) != 0:
             return 1
         for run in runs.values():
-            score(run, {"synth48": synth, "real": args.real}, args.steps, args.threads)
+            score(run, {"synth48": synth, "synthreal48": synthreal, "real": args.real}, args.steps, args.threads)
     print(report(args.root, tables, args.steps))
     return 0
 
