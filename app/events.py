@@ -39,6 +39,7 @@ class Request:
     cases: bool = True
     sweep_factors: str = "1:8:1"
     run_id: str | None = None
+    page_id: str | None = None
 
     @classmethod
     def from_values(cls, values: dict) -> "Request":
@@ -157,7 +158,7 @@ class Events:
         r = self.request(values)
         pair = self.pair(r)
         settings = r.settings()
-        for u in pushed_run(run_stream(self.session, pair, settings)):
+        for u in pushed_run(run_stream(self.session, pair, settings, page_id=r.page_id)):
             warn = "".join(f"\n> ⚠️ {w}" for w in u.warnings)
             elapsed = "" if u.done else f" ({u.elapsed_s:.1f} s)"
             out = {"status": f"**{u.status}**{elapsed}{warn}"}
@@ -220,6 +221,17 @@ class Events:
             return f"{v['ckpt_model']}: back to the default weights"
         _, label = self.session.model(v["ckpt_model"])  # loads now: a checkpoint that does not fit fails here
         return f"{v['ckpt_model']}: {label}"
+
+    def load(self, viser_url: str | None) -> dict:
+        """A page opened: its id, and its viser view (which follows this page's runs)."""
+        import uuid
+
+        from app.page import viser_embed
+
+        out = {"page_id": uuid.uuid4().hex}
+        if viser_url:
+            out["viser_html"], out["viser_links"] = viser_embed(viser_url, out["page_id"])
+        return out
 
     def viewer(self, run_id: str | None = None) -> str:
         """The embedded Rerun viewer, loaded on demand (never by default: it needs the browser's GPU): this

@@ -36,6 +36,7 @@ class Page:
     """Every component the events read or write (layout-only containers are not kept)."""
 
     run_id: object
+    page_id: object  # this page's id (set on load): its viser panel follows its own runs
     gallery_samples: object
     sample_name: object
     left_f: object
@@ -69,6 +70,8 @@ class Page:
     viewer_html: object
     viewer_links: object
     renderer_md: object
+    viser_html: object  # the embedded viser view of this page (set on load; None with --no-viser)
+    viser_links: object
     sweep_factors: object
     sweep_btn: object
     sweep_status: object
@@ -138,23 +141,40 @@ def _results_column(first: Sample | None) -> dict:
     return c
 
 
-def _viewer_tab(title: str, url: str | None, off_note: str, height: int, lazy: bool) -> dict:
-    """An embedded viewer: loaded only when its button is pressed (lazy), with a link to its own tab."""
+def _rerun_tab(url: str | None) -> dict:
+    """The Rerun viewer: loaded only when its button is pressed (it needs the browser's GPU), with a link to its
+    own tab."""
     import gradio as gr
 
     c = {"viewer_btn": None, "viewer_html": None, "viewer_links": None, "renderer_md": None}
     if not url:
-        gr.Markdown(off_note)
+        gr.Markdown("the Rerun viewer is not embedded (started with --spawn, --connect or --no-rerun); every run "
+                    "is still saved as an .rrd in the downloads")
         return c
-    if lazy:
-        c["renderer_md"] = gr.Markdown()
-        c["viewer_btn"] = gr.Button(f"load the {title} here (it needs the browser's GPU)")
-        c["viewer_html"] = gr.HTML()
-        c["viewer_links"] = gr.Markdown(f"[open the live viewer in its own tab]({url})", label="viewer links")
-    else:
-        gr.HTML(f'<iframe src="{url}" style="width:100%;height:{height}px;border:0"></iframe>')
-        gr.Markdown(f"[open the {title} in its own tab]({url})")
+    c["renderer_md"] = gr.Markdown()
+    c["viewer_btn"] = gr.Button("load the Rerun viewer here (it needs the browser's GPU)")
+    c["viewer_html"] = gr.HTML()
+    c["viewer_links"] = gr.Markdown(f"[open the live viewer in its own tab]({url})", label="viewer links")
     return c
+
+
+def _viser_tab(url: str | None) -> dict:
+    """The viser view, embedded when the page loads (its address carries the page's id)."""
+    import gradio as gr
+
+    if not url:
+        gr.Markdown("viser is off (--no-viser)")
+        return {"viser_html": None, "viser_links": None}
+    return {"viser_html": gr.HTML(), "viser_links": gr.Markdown()}
+
+
+def viser_embed(url: str, page_id: str, height: int = 700) -> tuple[str, str]:
+    """(iframe, link) of this page's viser view."""
+    from app.viser_view import page_url
+
+    src = page_url(url, page_id)
+    return (f'<iframe src="{src}" style="width:100%;height:{height}px;border:0"></iframe>',
+            f"[open the viser view in its own tab]({src}) (it follows this page's runs)")
 
 
 def _sweep_tab() -> dict:
@@ -182,7 +202,7 @@ def build_page(samples: list[Sample], *, rerun_url: str | None, viser_url: str |
     gr.Markdown(HELP)
     for note in notes:
         gr.Markdown(f"> {note}")
-    c = {"run_id": gr.State(None)}
+    c = {"run_id": gr.State(None), "page_id": gr.State(None)}
     with gr.Tab("explore"):
         with gr.Row():
             with gr.Column(scale=2, min_width=360):
@@ -190,11 +210,9 @@ def build_page(samples: list[Sample], *, rerun_url: str | None, viser_url: str |
             with gr.Column(scale=3, min_width=480):
                 c.update(_results_column(first))
     with gr.Tab("Rerun (iterations, cost probe, 3D)"):
-        c.update(_viewer_tab("Rerun viewer", rerun_url, "the Rerun viewer is not embedded (started with --spawn, "
-                             "--connect or --no-rerun); every run is still saved as an .rrd in the downloads",
-                             760, lazy=True))
+        c.update(_rerun_tab(rerun_url))
     with gr.Tab("3D point clouds (viser)"):
-        _viewer_tab("viser view", viser_url, "viser is off (--no-viser)", 700, lazy=False)
+        c.update(_viser_tab(viser_url))
     with gr.Tab("severity sweep"):
         c.update(_sweep_tab())
     return Page(**c)

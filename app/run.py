@@ -222,7 +222,8 @@ def _stream_model(session, state: RunState, prep: Prepared, pub: Publisher, page
                               stage="model_done", model=name)
 
 
-def _shown_again(session: Session, state: RunState, probe_xy: tuple[int, int], t0: float) -> RunUpdate:
+def _shown_again(session: Session, state: RunState, probe_xy: tuple[int, int], t0: float,
+                 page_id: str | None) -> RunUpdate:
     """The final update of an earlier run with the same pair and settings: its gallery, table, files and
     recording as they are, its rows marked cached, the probe at this request's pixel (the same object when it
     did not move)."""
@@ -233,16 +234,18 @@ def _shown_again(session: Session, state: RunState, probe_xy: tuple[int, int], t
     if probe is None or (probe.x, probe.y) != tuple(probe_xy):
         probe = probe_state(state, *probe_xy, viewer_url=session.viewer_url)
     if session.viser is not None:
-        session.viser.show_again(state.run_id)
+        session.viser.show_again(state.run_id, page=page_id)
     status = (f"done in {time.perf_counter() - t0:.2f} s · run {state.run_id} (the same pair and settings as "
               "this earlier run: its results are shown again, nothing was recomputed)")
     return replace(final, status=status, gallery_changed=True, probe=probe, elapsed_s=time.perf_counter() - t0,
                    metrics=[{**row, "cached": "yes"} for row in final.metrics], again=True)
 
 
-def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[RunUpdate]:
+def run_stream(session: Session, pair: Pair, settings: RunSettings, *, page_id: str | None = None
+               ) -> Iterator[RunUpdate]:
     """Run the selected models on the pair: SGBM first, then each network's iterations, every result published
     once to the page, Rerun, viser and the files; cached (pair, degradation, model, iterations) results replay.
+    page_id: the Gradio page that asked (its viser panel follows its own runs).
     The same pair and settings as a kept finished run (the probe pixel aside) give that run's final update
     again at once, without waiting in the queue.
 
@@ -259,7 +262,7 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
     probe_xy = settings.probe or (w // 2, h // 2)
     earlier = session.finished_run(pair, settings)
     if earlier is not None:  # the same inputs and settings: show that run again (no queue, nothing recomputed)
-        yield _shown_again(session, earlier, probe_xy, t0)
+        yield _shown_again(session, earlier, probe_xy, t0, page_id)
         return
     for ahead in session.wait_heavy():
         yield RunUpdate(status=f"waiting: {ahead} run(s) ahead of this one", run_id="", stage="queued",
@@ -269,7 +272,8 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings) -> Iterator[
         state = session.new_run(pair, settings, prep.right_given, prep.spec)
         page = PageSink(state, prep)
         with RerunSink(state, prep, session.viewer_url, probe_xy) as rerun_sink:
-            pub = Publisher(state, prep, page, rerun_sink, ViserSink(session.viser, state, prep), FileSink(state))
+            pub = Publisher(state, prep, page, rerun_sink, ViserSink(session.viser, state, prep, page_id),
+                            FileSink(state))
             page.warnings += rerun_sink.warnings
             try:
                 yield page.update("inputs ready", t0, stage="inputs")

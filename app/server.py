@@ -139,7 +139,7 @@ def _wire(page: Page, ev: Events) -> None:
                     show_progress="hidden")
     page.left_f.upload(lambda: SOURCE_UPLOAD, None, page.source, api_name=False)
     # Run and Sweep queue on the Session's own lock (so a waiting page shows its place), not on Gradio's
-    page.run_btn.click(as_gr_error(named(run, run_n + ("run_id",))), comps(run_n + ("run_id",)),
+    page.run_btn.click(as_gr_error(named(run, run_n + ("run_id", "page_id"))), comps(run_n + ("run_id", "page_id")),
                        _components(page, RUN_FIELDS), api_name="run", concurrency_limit=8, concurrency_id="runs")
     page.left_img.select(as_gr_error(named(probe_click, ("run_id",), select)), [page.run_id],
                          _components(page, PROBE_FIELDS), api_name=False, concurrency_limit=4)
@@ -169,6 +169,8 @@ def build_demo(session: Session, samples: list[Sample], config: PageConfig | Non
         pair_n = _present(page, PAIR_FIELDS)
         demo.load(named(lambda values: ev.preview(values)[1], pair_n), [getattr(page, n) for n in pair_n],
                   page.pair_info, api_name=False)
+        demo.load(lambda: _by_component(page, ev.load(config.viser_url)), None,
+                  _components(page, ("page_id", "viser_html", "viser_links")), api_name=False, queue=False)
     demo.queue(default_concurrency_limit=1)
     return demo
 

@@ -207,8 +207,8 @@ class RerunSink:
 class ViserSink:
     """Collects the run's clouds and sets the viser scene once, when the run is complete."""
 
-    def __init__(self, view, state: RunState, prep) -> None:
-        self.view, self.state, self.prep = view, state, prep
+    def __init__(self, view, state: RunState, prep, page_id: str | None = None) -> None:
+        self.view, self.state, self.prep, self.page_id = view, state, prep, page_id  # page_id: the page that ran it
         self.layers: dict = {}
 
     def publish(self, p: Published) -> None:
@@ -231,7 +231,7 @@ class ViserSink:
         c = self.prep.calib
         networks = [n for n in self.layers if n not in ("sgbm", "gt")]
         self.view.set_scene(self.layers, CameraSpec(c.fx, c.fy, c.cx, c.cy, self.state.pair.left),
-                            select=networks[-1] if networks else None, label=self.state.run_id)
+                            select=networks[-1] if networks else None, label=self.state.run_id, page=self.page_id)
 
 
 class FileSink:

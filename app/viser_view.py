@@ -8,6 +8,10 @@ With `per_client=True` (the app) every browser gets its own controls and scene (
 `client.gui` / `client.scene`), so one user's choices never move another's view; without it (tests, scripts)
 one panel lives on the server's shared GUI (`view.panel`).
 
+Each Gradio page embeds the view at `page_url(viser_url, page_id)`: the viser client then opens its websocket
+at /page/<page_id>, which tells this server which page a browser panel belongs to. Such a panel lists and
+follows that page's runs only; a panel opened without a page id (the plain viser URL) sees every run.
+
 `ViserView` is driven by its own GUI (in the browser) and by the app (`set_scene`); every GUI callback is a plain
 method, so tests set `handle.value` from Python and read the scene state back.
 """
@@ -28,6 +32,23 @@ __all__ = ["CameraSpec", "CloudLayer", "FilterSettings", "ViserPanel", "ViserVie
 
 NONE = "(none)"
 LATEST = "latest run"
+PAGE_PATH = "/page/"
+
+
+def page_url(viser_url: str, page_id: str) -> str:
+    """The viser page whose websocket says it belongs to the Gradio page `page_id` (viser's `?websocket=`)."""
+    base = viser_url.rstrip("/")
+    ws = base.replace("https://", "wss://", 1).replace("http://", "ws://", 1)
+    return f"{base}/?websocket={ws}{PAGE_PATH}{page_id}"
+
+
+def page_of_path(path: str | None) -> str | None:
+    """The page id in a websocket request path '/page/<id>' (None for any other path)."""
+    path = (path or "").partition("?")[0]
+    if not path.startswith(PAGE_PATH):
+        return None
+    page = path[len(PAGE_PATH):].strip("/")
+    return page if page and page.isalnum() else None
 # Default of the minimum-confidence slider, chosen on the 48 held-out synthetic scenes by a rule fixed first
 # (tools/confidence_threshold.py: the largest threshold that keeps >= 90 % of the pixels within 1 px): for
 # ivf_small at k = 1 and 4 grey, 0.30 keeps 96.0 % of them and drops 33.9 % of those off by more than 3 px
@@ -111,6 +132,7 @@ class RunScene:
     layers: dict[str, CloudLayer]
     camera: CameraSpec | None
     select: str | None = None
+    pages: set[str] = field(default_factory=set)  # the Gradio pages that ran (or re-ran) it
 
 
 class ViserPanel:
@@ -120,8 +142,10 @@ class ViserPanel:
     voxel_size, remove_outliers, export_button, status; `shown`: scene node -> points shown.
     """
 
-    def __init__(self, view: "ViserView", gui, scene, camera, client=None) -> None:
+    def __init__(self, view: "ViserView", gui, scene, camera, client=None, page: str | None = None) -> None:
         self.view, self.gui, self.scene, self.camera_api, self.client = view, gui, scene, camera, client
+        self.page = page  # the Gradio page this browser panel belongs to (None: every run)
+        self._scene: RunScene | None = None  # the run shown
         self._lock = threading.RLock()
         self.layers: dict[str, CloudLayer] = {}
         self.camera: CameraSpec | None = None
@@ -129,7 +153,7 @@ class ViserPanel:
         self._handles: dict[str, object] = {}
         self.last_export: Path | None = None
         gui.add_markdown("**IVF-AStereo point clouds** — left camera frame")
-        self.run = gui.add_dropdown("run", [LATEST, *view.runs], initial_value=LATEST)
+        self.run = gui.add_dropdown("run", [LATEST, *view.labels(page)], initial_value=LATEST)
         self.source = gui.add_dropdown("model cloud", [NONE], initial_value=NONE)
         self.show_gt = gui.add_checkbox("show GT cloud", True)
         self.color_by = gui.add_dropdown("colour by", ["image", "error", "confidence"], initial_value="image")
@@ -151,17 +175,20 @@ class ViserPanel:
     # -- which run
     def runs_changed(self) -> None:
         """A run was added or forgotten: update the picker; a panel following the latest run shows it."""
-        options = [LATEST, *self.view.runs]
+        options = [LATEST, *self.view.labels(self.page)]
         keep = self.run.value if self.run.value in options else LATEST
         self.run.options = options
         self.run.value = keep
-        if keep == LATEST:
+        if keep == LATEST and self.view.scene_of(LATEST, self.page) is not self._scene:  # not for others' runs
             self.show_run()
 
     def show_run(self) -> None:
-        scene = self.view.scene_of(self.run.value)
+        scene = self.view.scene_of(self.run.value, self.page)
+        self._scene = scene
         if scene is not None:
             self.set_scene(scene.layers, scene.camera, select=scene.select)
+        elif self.page is not None:
+            self.status.content = "no run from this page yet: press Run on the explore tab"
 
     def set_scene(self, layers: dict[str, CloudLayer], camera: CameraSpec | None, *, select: str | None = None) -> None:
         """Show these clouds (name -> layer; "gt" is the ground truth) and the camera frustum."""
@@ -298,7 +325,17 @@ class ViserView:
             self.panel = ViserPanel(self, self.server.gui, self.server.scene, self.server.initial_camera)
 
     def _connect(self, client) -> None:
-        self.panels[client.client_id] = ViserPanel(self, client.gui, client.scene, client.camera, client)
+        self.panels[client.client_id] = ViserPanel(self, client.gui, client.scene, client.camera, client,
+                                                   page=self._page_of(client))
+
+    def _page_of(self, client) -> str | None:
+        """The page id of the websocket path this browser connected on (see `page_url`). viser has no public
+        accessor for the request, so this reads its websocket server's connection table; None if that changes."""
+        try:
+            connection = self.server._websock_server._live_connections[client.client_id]
+            return page_of_path(connection.request.path)
+        except (AttributeError, KeyError, TypeError):
+            return None
 
     @property
     def port(self) -> int:
@@ -312,19 +349,28 @@ class ViserView:
     def stop(self) -> None:
         self.server.stop()
 
-    def scene_of(self, label: str | None) -> RunScene | None:
-        """The run named `label` (LATEST = the newest), or None."""
+    def labels(self, page: str | None = None) -> list[str]:
+        """The kept runs, oldest first: all of them, or those page `page` ran."""
+        with self._lock:
+            return [k for k, r in self.runs.items() if page is None or page in r.pages]
+
+    def scene_of(self, label: str | None, page: str | None = None) -> RunScene | None:
+        """The run named `label` (LATEST = the newest; of page `page`'s runs when it is given), or None."""
         with self._lock:
             if label == LATEST or label is None:
-                return next(reversed(self.runs.values()), None)
+                own = [r for r in self.runs.values() if page is None or page in r.pages]
+                return own[-1] if own else None
             return self.runs.get(label)
 
-    def show_again(self, label: str) -> None:
-        """Make a kept run the latest again (a page re-ran its settings): panels following the latest show it."""
+    def show_again(self, label: str, page: str | None = None) -> None:
+        """Make a kept run the latest again (a page re-ran its settings; it becomes one of that page's runs):
+        panels following the latest show it."""
         with self._lock:
             if label not in self.runs:
                 return
             self.runs.move_to_end(label)
+            if page:
+                self.runs[label].pages.add(page)
         self._runs_changed()
 
     def _runs_changed(self) -> None:
@@ -334,12 +380,13 @@ class ViserView:
             panel.runs_changed()
 
     def set_scene(self, layers: dict[str, CloudLayer], camera: CameraSpec | None, *, select: str | None = None,
-                  label: str | None = None) -> None:
-        """Add a run's clouds (name -> layer; "gt" is the ground truth) under `label` (default: a counter);
-        every panel that follows the latest run shows it, the others keep their pick."""
+                  label: str | None = None, page: str | None = None) -> None:
+        """Add a run's clouds (name -> layer; "gt" is the ground truth) under `label` (default: a counter), run
+        from Gradio page `page` (None: from a script); every panel that follows the latest run (of that page,
+        for a page's panel) shows it, the others keep their pick."""
         with self._lock:
             label = label or f"run {len(self.runs) + 1}"
-            self.runs[label] = RunScene(label, dict(layers), camera, select)
+            self.runs[label] = RunScene(label, dict(layers), camera, select, {page} if page else set())
             self.runs.move_to_end(label)
             while len(self.runs) > self.keep_runs:
                 self.runs.popitem(last=False)

@@ -188,6 +188,8 @@ def test_the_same_run_again_is_shown_again_at_once(session):
     assert [r["cached"] for r in again.metrics] == ["yes", "yes"]
     assert [r["EPE"] for r in again.metrics] == [r["EPE"] for r in first.metrics]
     assert session.viser.shown_again == [first.run_id]
+    list(app_run.run_stream(session, pair, settings(), page_id="p2"))  # another page runs it: viser is told
+    assert session.viser.shown_again == [first.run_id] * 2 and session.viser.pages == [None, None, "p2"]
     moved = list(app_run.run_stream(session, pair, settings(probe=(10, 30))))[-1]  # another probe pixel only
     assert moved.run_id == first.run_id and (moved.probe.x, moved.probe.y) == (10, 30)
     assert (first.probe.x, first.probe.y) == (40, 20)
@@ -467,14 +469,16 @@ class RecordingViser:
 
     def __init__(self):
         self.scenes = []
-
         self.shown_again = []
+        self.pages = []
 
-    def set_scene(self, layers, camera, *, select=None, label=None):
+    def set_scene(self, layers, camera, *, select=None, label=None, page=None):
         self.scenes.append((layers, camera, select))
+        self.pages.append(page)
 
-    def show_again(self, label):
+    def show_again(self, label, page=None):
         self.shown_again.append(label)
+        self.pages.append(page)
 
 
 def _rrd_depth(path, entity):
@@ -711,3 +715,19 @@ def test_run_again_on_the_page_that_shows_that_run_sends_only_what_differs(sessi
     assert elsewhere["run_id"] == first["run_id"] and "outputs" in elsewhere and "files" in elsewhere
     moved = list(ev.run({**values, "run_id": first["run_id"], "probe_text": "10, 30"}))[-1]
     assert "probe_md" in moved and "(10, 30)" in moved["probe_md"] and "outputs" not in moved
+
+
+def test_the_page_that_ran_it_reaches_viser_and_each_page_gets_its_own_id(session):
+    from dataclasses import fields
+
+    from app.events import Events
+    from app.page import Page
+
+    session.viser = RecordingViser()
+    list(app_run.run_stream(session, tiny_pair(), settings(), page_id="abc"))
+    assert session.viser.pages == ["abc"]
+    ev = Events(session, [], Page(**{f.name: None for f in fields(Page)}))
+    a, b = ev.load("http://127.0.0.1:8080/"), ev.load("http://127.0.0.1:8080/")
+    assert a["page_id"] != b["page_id"]
+    assert f"ws://127.0.0.1:8080/page/{a['page_id']}" in a["viser_html"] and a["page_id"] in a["viser_links"]
+    assert ev.load(None).keys() == {"page_id"}

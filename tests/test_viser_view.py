@@ -147,3 +147,61 @@ def test_min_confidence_slider_filters_the_shown_cloud(view):
     assert view.panel.shown["/clouds/model"] == 400
     view.panel.min_confidence.value = 0.5
     assert view.panel.shown["/clouds/model"] == int((conf >= 0.5).sum())
+
+
+def test_page_url_carries_the_page_id_to_the_websocket_path():
+    from urllib.parse import parse_qs, urlparse
+
+    from app.viser_view import page_of_path, page_url
+
+    url = page_url("http://127.0.0.1:8080/", "ab12")
+    ws = parse_qs(urlparse(url).query)["websocket"][0]
+    assert url.startswith("http://127.0.0.1:8080/?") and ws == "ws://127.0.0.1:8080/page/ab12"
+    assert page_of_path(urlparse(ws).path) == "ab12"
+    assert page_of_path("/") is None and page_of_path("/page/") is None and page_of_path("/page/../x") is None
+    assert page_of_path(None) is None
+
+
+def test_a_pages_panel_lists_and_follows_only_that_pages_runs(view):
+    from app.viser_view import ViserPanel
+
+    cam = view.runs["run 1"].camera  # "run 1" came from no page (a script)
+    mine = ViserPanel(view, view.server.gui, view.server.scene, view.server.initial_camera, page="a")
+    view.panels[101] = mine
+    assert list(mine.run.options) == ["latest run"] and mine.shown == {}
+    assert "no run from this page yet" in mine.status.content
+    view.set_scene({"igev": layer(50, 1.0, 3)}, cam, label="b1", page="b")  # another page's run
+    assert list(mine.run.options) == ["latest run"] and mine.shown == {}
+    view.set_scene({"ivf": layer(70, 1.0, 4)}, cam, label="a1", page="a")
+    assert list(mine.run.options) == ["latest run", "a1"] and mine.shown["/clouds/model"] == 70
+    view.set_scene({"igev": layer(60, 1.0, 5)}, cam, label="b2", page="b")
+    assert mine.shown["/clouds/model"] == 70  # still its own latest
+    assert view.panel.shown["/clouds/model"] == 60  # the panel without a page follows every run
+    view.show_again("b2", page="a")  # page "a" re-ran b2's settings: b2 becomes one of its runs
+    assert list(mine.run.options) == ["latest run", "a1", "b2"] and mine.shown["/clouds/model"] == 60
+
+
+def test_the_page_id_is_read_from_a_real_websocket_connection(tmp_path):
+    """viser fires on_client_connect only after the browser's first camera message; the page id comes from the
+    connection's request path, read through viser internals (`ViserView._page_of`): checked on a real socket."""
+    import time
+    from types import SimpleNamespace
+
+    import viser
+    from websockets.sync.client import connect
+
+    view = ViserView(host="127.0.0.1", port=0, export_dir=tmp_path, per_client=True)
+    protocol = [f"viser-v{viser.__version__}"]
+    try:
+        for path, page in (("/page/ab12", "ab12"), ("/", None)):
+            with connect(f"ws://127.0.0.1:{view.port}{path}", subprotocols=protocol):
+                live = view.server._websock_server._live_connections
+                deadline = time.monotonic() + 10
+                while not live and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                assert len(live) == 1
+                assert view._page_of(SimpleNamespace(client_id=next(iter(live)))) == page
+            while live and time.monotonic() < deadline:
+                time.sleep(0.05)
+    finally:
+        view.stop()
