@@ -139,14 +139,17 @@ def _wire(page: Page, ev: Events) -> None:
                     show_progress="hidden")
     page.left_f.upload(lambda: SOURCE_UPLOAD, None, page.source, api_name=False)
     # Run and Sweep queue on the Session's own lock (so a waiting page shows its place), not on Gradio's
+    # Run and Sweep stream their own status line (stage, elapsed seconds, queue place), so Gradio's animated
+    # progress overlay on every output is off: in a browser that renders in software it takes CPU from the run
     page.run_btn.click(as_gr_error(named(run, run_n + ("run_id", "page_id"))), comps(run_n + ("run_id", "page_id")),
-                       _components(page, RUN_FIELDS), api_name="run", concurrency_limit=8, concurrency_id="runs")
+                       _components(page, RUN_FIELDS), api_name="run", concurrency_limit=8, concurrency_id="runs",
+                       show_progress="hidden")
     page.left_img.select(as_gr_error(named(probe_click, ("run_id",), select)), [page.run_id],
                          _components(page, PROBE_FIELDS), api_name=False, concurrency_limit=4)
     page.probe_text.submit(as_gr_error(named(probe_submit, ("run_id", "probe_text"))), [page.run_id, page.probe_text],
                            _components(page, PROBE_FIELDS), api_name="probe", concurrency_limit=4)
     page.sweep_btn.click(as_gr_error(named(sweep, sweep_n)), comps(sweep_n), _components(page, SWEEP_FIELDS),
-                         api_name="sweep", concurrency_limit=8, concurrency_id="runs")
+                         api_name="sweep", concurrency_limit=8, concurrency_id="runs", show_progress="hidden")
     page.ckpt_file.change(as_gr_error(named(checkpoint, ("ckpt_model", "ckpt_file"))),
                           [page.ckpt_model, page.ckpt_file], page.ckpt_status, api_name="checkpoint",
                           concurrency_limit=1, concurrency_id="runs")

@@ -126,3 +126,15 @@ def test_api_names_its_parameters_and_the_table_has_headers_before_a_run(app):
     config = app.demo.config
     metrics = next(c for c in config["components"] if c.get("props", {}).get("label", "").startswith("metrics"))
     assert metrics["props"]["value"]["headers"][:4] == ["model", "weights", "iters", "EPE"]
+
+
+def test_run_and_sweep_draw_no_progress_overlay_and_the_page_gets_its_viser_view_on_load(app):
+    """Gradio's animated progress overlay cost a software-rendering browser ~0.3 s of CPU before ivf's first
+    iteration (README, app latency): Run and Sweep show their own status line instead."""
+    deps = app.demo.config["dependencies"]
+    by_api = {d.get("api_name"): d for d in deps}
+    assert by_api["run"]["show_progress"] == "hidden" and by_api["sweep"]["show_progress"] == "hidden"
+    comps = {c["id"]: c for c in app.demo.config["components"]}
+    loads = [d for d in deps if any(t[1] == "load" for t in d["targets"])]
+    outs = [comps[o]["type"] for d in loads for o in d["outputs"]]
+    assert outs.count("state") == 1 and "html" in outs  # page_id and the viser iframe
