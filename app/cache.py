@@ -1,15 +1,33 @@
 """The app's result cache: an LRU of model results bounded by count and by bytes (traces and cost volumes are
-large), so a long-running server does not grow with every distinct run."""
+large), so a long-running server does not grow with every distinct run; and `mapped`, which moves a kept run's
+cost volumes out of memory into a memory-mapped file of its run folder."""
 from __future__ import annotations
 
 import threading
 from collections import OrderedDict
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ivf.files import atomic_path
+
 if TYPE_CHECKING:  # app.session imports this module
     from app.session import ModelResult
+
+
+def mapped(tensor, path: Path):
+    """`tensor` (CPU, any dtype) written once to `path` (.npy of its raw bytes) and read back memory-mapped
+    (copy-on-write): the same values, but only the pages a reader touches count in the process's RSS, and the
+    kernel may drop them again under pressure. A probe click reads one pixel's column of a volume."""
+    import torch
+
+    t = tensor.detach().cpu().contiguous()
+    raw = t.view(-1).view(torch.uint8).numpy()  # bfloat16 has no numpy dtype: keep the bytes
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.save(f, raw)
+    back = torch.from_numpy(np.load(path, mmap_mode="c"))
+    return back.view(t.dtype).view(t.shape)
 
 
 def nbytes(obj: Any, depth: int = 0, seen: set | None = None) -> int:

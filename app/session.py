@@ -143,6 +143,20 @@ class ModelResult:
             pred = replace(pred, trace=None)
         return replace(self, records=[], prediction=pred)
 
+    def on_disk(self, folder: Path) -> "ModelResult":
+        """This result with its cost volumes (the prediction's and the probe's cases) memory-mapped from .npy
+        files in `folder` (app.cache.mapped): what a kept run needs to answer pixel clicks, without holding
+        8–30 MB per network in memory for each of the kept runs."""
+        from app.cache import mapped
+
+        pred = self.prediction
+        if pred is not None and pred.volumes:
+            pred = replace(pred, volumes={k: mapped(v, folder / f"{self.model}_{k}.npy")
+                                          for k, v in pred.volumes.items()})
+        cases = {case: {k: mapped(v, folder / f"{self.model}_{case}_{k}.npy") for k, v in vols.items()}
+                 for case, vols in self.case_volumes.items()}
+        return replace(self, prediction=pred, case_volumes=cases)
+
     @property
     def nbytes(self) -> int:
         """Bytes held by the arrays and tensors of this result (disparity, trace, volumes, case volumes)."""
@@ -366,7 +380,10 @@ class Session:
         return (pair.key, s, tuple(str(self.checkpoint_for(m)) for m in s.models), self.precision)
 
     def finish_run(self, state: RunState, final) -> None:
-        """Keep a finished run's last update; the same pair and settings will be answered from it."""
+        """Keep a finished run's last update (the same pair and settings will be answered from it) and move its
+        cost volumes to its folder (memory-mapped; deleted with it)."""
+        if state.out_dir is not None:
+            state.results = {n: r.on_disk(state.out_dir / "volumes") for n, r in state.results.items()}
         state.final = final
         self._finished[self.run_key(state.pair, state.settings)] = state.run_id
 

@@ -731,3 +731,26 @@ def test_the_page_that_ran_it_reaches_viser_and_each_page_gets_its_own_id(sessio
     assert a["page_id"] != b["page_id"]
     assert f"ws://127.0.0.1:8080/page/{a['page_id']}" in a["viser_html"] and a["page_id"] in a["viser_links"]
     assert ev.load(None).keys() == {"page_id"}
+
+
+def test_kept_runs_hold_their_cost_volumes_on_disk_and_answer_clicks_alike(session):
+    import torch
+
+    from app.cache import mapped
+    from app.probe import probe_run
+
+    for dtype in (torch.float32, torch.bfloat16):
+        t = torch.randn(1, 5, 3, 4).to(dtype)
+        back = mapped(t, session.out_dir / f"t_{dtype}.npy")
+        assert back.dtype == dtype and back.shape == t.shape and torch.equal(back, t)
+    final = list(app_run.run_stream(session, tiny_pair(), settings(probe=(40, 20))))[-1]  # cases on
+    state = session.run(final.run_id)
+    files = sorted(p.name for p in (state.out_dir / "volumes").iterdir())
+    assert "ivf_cat.npy" in files and "ivf_cor.npy" in files and any("_asym_" in f for f in files), files
+    kept = state.results["ivf"]
+    cached = session.cache.get(next(k for k in session.cache._items if k[2] == "ivf"))
+    for k, v in kept.prediction.volumes.items():  # the same values, no longer the cached tensors' memory
+        assert torch.equal(v, cached.prediction.volumes[k])
+        assert v.untyped_storage().data_ptr() != cached.prediction.volumes[k].untyped_storage().data_ptr()
+    again = probe_run(session, final.run_id, 40, 20)  # a click after the run reads the mapped volumes
+    assert again.rows == final.probe.rows and again.markdown == final.probe.markdown
