@@ -182,7 +182,8 @@ def add_case_volumes(session: Session, pair: Pair, prep: Prepared, settings: Run
     model, _ = session.model(res.model, phase2_start=settings.phase2_start)
     t = time.perf_counter()
     try:
-        res.case_volumes = case_volumes(model, pair.left, prep.right_given, prep.left_degraded, prep.right_original)
+        res.case_volumes = _FORWARD.submit(case_volumes, model, pair.left, prep.right_given, prep.left_degraded,
+                                           prep.right_original).result()  # on the one forward thread
     except UserError as exc:
         return f"{res.model}: no cost volumes for the probe ({exc})"
     res.case_seconds = time.perf_counter() - t

@@ -754,3 +754,19 @@ def test_kept_runs_hold_their_cost_volumes_on_disk_and_answer_clicks_alike(sessi
         assert v.untyped_storage().data_ptr() != cached.prediction.volumes[k].untyped_storage().data_ptr()
     again = probe_run(session, final.run_id, 40, 20)  # a click after the run reads the mapped volumes
     assert again.rows == final.probe.rows and again.markdown == final.probe.markdown
+
+
+def test_the_probe_case_volumes_run_on_the_one_forward_thread(session, monkeypatch):
+    import threading
+
+    import ivf.probe
+
+    names, real = [], ivf.probe.case_volumes
+
+    def spy(*args, **kwargs):
+        names.append(threading.current_thread().name)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ivf.probe, "case_volumes", spy)
+    list(app_run.run_stream(session, tiny_pair(), settings()))
+    assert names and all(n.startswith("ivf-forward") for n in names), names
