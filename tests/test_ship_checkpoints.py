@@ -25,3 +25,18 @@ def test_a_milestone_card_of_a_symmetric_run():
                      [], [{"model": "ivf", "factor": 1.0, "epe": 3.0, "d1": 20.0}], 1_000_000)
     assert "asymmetric degradation of the right view" in text and "`corr.backbone=convnext_atto`" in text
     assert "| ivf | 3.00 / 20.0 |" in text
+
+
+def test_a_milestone_card_quotes_the_drivers_held_out_scores(tmp_path):
+    import json
+
+    rows = [{"model": "ivf", "factor": 1.0, "color": "gray", "epe": 6.24, "d1": 27.9},
+            {"model": "ivf", "factor": 4.0, "color": "gray", "epe": 6.39, "d1": 28.9}]
+    (tmp_path / "synthval_plain_step002000.json").write_text(json.dumps({"summary": rows}))
+    scores = ship.milestone_scores(tmp_path, 2000)
+    assert list(scores) == ["plain"] and ship.milestone_scores(tmp_path, 4000) == {}
+    meta = {"data": "synthetic", "steps": 2000, "schedule_steps": 30000, "batch": 4, "crop": [192, 256],
+            "iters": 8, "lr": 4e-4, "precision": "bf16", "seed": 0, "degrade_right": True, "settings": [],
+            "batchnorm": "frozen"}
+    text = ship.card("ivf", meta, [], [], 1_000_000, scores=scores)
+    assert "at step 2,000" in text and "| 6.24 / 27.9 | 6.39 / 28.9 |" in text

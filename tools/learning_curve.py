@@ -1,11 +1,13 @@
 """Learning curves of the like-for-like runs (issue 14): held-out synthetic EPE against training steps.
 
     .venv/bin/python tools/learning_curve.py --root RUNS [--out tools/screenshots/learning_curve.png]
+        [--reference plain=RUNS/shipped_ref/synthval.json --reference real=RUNS/shipped_ref/synthreal.json]
 
 Reads every milestone evaluation the training driver wrote (RUNS/recipe2/<run>_small/synthval_<set>_stepNNNNNN
 .json, tools/train_recipe2.py) and plots mean EPE at k = 1 and k = 4 (right view grey) per run, one panel per
 (held-out set, k); prints the same numbers as a markdown table. Only held-out synthetic scenes: the real ones
-are measured once, at the end, for the report.
+are measured once, at the end, for the report. --reference SET=JSON adds the shipped `ivf_small` (an `ivf eval`
+JSON on that held-out set) as a flat line: the mark a new run has to pass.
 """
 from __future__ import annotations
 
@@ -33,14 +35,28 @@ def curves(root: Path) -> dict[tuple[str, str], dict[str, dict[int, float]]]:
     return out
 
 
+def reference(specs: list[str], model: str = "ivf") -> dict[tuple[str, str], float]:
+    """{(set, k): EPE} of `model` from `ivf eval` JSONs given as SET=PATH."""
+    out = {}
+    for spec in specs:
+        name, _, path = spec.partition("=")
+        for row in json.loads(Path(path).read_text())["summary"]:
+            if row["model"] == model and row["color"] == "gray" and row.get("epe") is not None:
+                out[(name, f"{float(row['factor']):g}")] = row["epe"]
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", required=True, type=Path)
     ap.add_argument("--out", type=Path, default=Path("tools/screenshots/learning_curve.png"))
+    ap.add_argument("--reference", action="append", default=[], metavar="SET=JSON",
+                    help="the shipped ivf_small's `ivf eval` JSON on held-out set SET (plain, real): a flat line")
     args = ap.parse_args()
     from ivf.evaluation.plots import line_plot
 
     data = curves(args.root)
+    ref = reference(args.reference)
     if not data:
         print(f"no milestone evaluations under {args.root / 'recipe2'} yet")
         return 1
@@ -49,6 +65,8 @@ def main() -> int:
     print("| set | k | run | " + " | ".join(f"{s:,}" for s in steps) + " |")
     print("|---|---|---|" + "---|" * len(steps))
     for (set_name, k), by_run in sorted(data.items()):
+        if (set_name, k) in ref:
+            by_run = {**by_run, "shipped ivf_small": {s: ref[(set_name, k)] for s in steps}}
         panels.append((f"EPE px, {set_name} k={k}", {r: [pts.get(s) for s in steps] for r, pts in by_run.items()}))
         for r, pts in by_run.items():
             cells = " | ".join("–" if pts.get(s) is None else f"{pts[s]:.2f}" for s in steps)

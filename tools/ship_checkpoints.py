@@ -79,8 +79,41 @@ def history_text(history: list[dict]) -> str:
     return "; ".join(parts)
 
 
+def milestone_scores(run: Path, step: int | None) -> dict[str, list[dict]]:
+    """{"plain"|"real": ivf eval summary} of the training driver's held-out evaluation at `step`
+    (RUN/synthval_<set>_stepNNNNNN.json, tools/train_recipe2.py), for the sets it has."""
+    if step is None:
+        return {}
+    out = {}
+    for name in ("plain", "real"):
+        path = run / f"synthval_{name}_step{step:06d}.json"
+        if path.exists():
+            out[name] = json.loads(path.read_text())["summary"]
+    return out
+
+
+def milestone_lines(name: str, step: int, scores: dict[str, list[dict]]) -> list[str]:
+    """The card's section on the held-out synthetic scores the training driver measured at this milestone."""
+    if not scores:
+        return []
+    sets = {"plain": "48 plain generator scenes (seeds 1,000,000..)", "real": "48 `--style real` scenes (seeds "
+            "2,000,000..)"}
+    factors = sorted({r["factor"] for rows in scores.values() for r in rows if r["model"] == name})
+    lines = [f"## Held-out synthetic EPE / D1 at step {step:,} (right view grey, {name}'s own iterations)", "",
+             f"The training driver's evaluation between chunks (RUN/synthval_<set>_step{step:06d}.json; the only "
+             "input for choosing a checkpoint).", "",
+             "| held-out set | " + " | ".join(f"k={f:g}" for f in factors) + " |", "|---|" + "---|" * len(factors)]
+    for key, rows in scores.items():
+        cells = []
+        for f in factors:
+            r = next((r for r in rows if r["model"] == name and r["factor"] == f and r.get("epe") is not None), None)
+            cells.append("-" if r is None else f"{r['epe']:.2f} / {r['d1']:.1f}")
+        lines.append(f"| {sets[key]} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: int,
-         synth: list[dict] | None = None, root: Path = Path(RUNS)) -> str:
+         synth: list[dict] | None = None, root: Path = Path(RUNS), scores: dict | None = None) -> str:
     loss = sum(float(r["loss"]) for r in rows) / max(len(rows), 1)
     epe = sum(float(r["epe"]) for r in rows) / max(len(rows), 1)
     lines = [
@@ -117,6 +150,7 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
           ["Not measured for this copy: it is a milestone of a run still training, and the real scenes are "
            "measured once, for the final report."]), "",
     ]
+    lines += milestone_lines(name, int(meta.get("steps") or 0), scores or {})
     if synth:
         lines += ["## EPE / D1 on 48 held-out synthetic scenes (training distribution, unseen seeds)", "",
                   f"Scenes made by `{SYNTH_SCENES}` (seeds the training corpus never used); then `{SYNTH_CMD}`.",
@@ -183,7 +217,8 @@ def main() -> int:
         params = sum(v.numel() for k, v in obj["state_dict"].items()
                      if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
         (dest / f"{stem}_small.md").write_text(card(name, obj["meta"], last_rows(run / "train_log.csv", upto=args.step),
-                                                    summary, params, synth, data_root))
+                                                    summary, params, synth, data_root,
+                                                    milestone_scores(run, args.step)))
         print(f"shipped {name}: step {obj['meta'].get('steps')} -> {dest / (stem + '_small.pt')}")
     return 0
 
