@@ -106,6 +106,9 @@ def main(argv=None) -> int:
                 print(f"| {r + 1} | {len(res)} | {time.perf_counter() - t:.1f} | "
                       f"{max(x['first_s'] or float('nan') for x in res):.2f} | {'yes' if good else 'NO'} | {rss:.0f} | "
                       f"{rss / rss0:.2f} |")
+                held = getattr(getattr(handle.demo, "state_holder", None), "session_data", None)
+                if held is not None:  # Gradio keeps a SessionState (page config + last outputs) per session
+                    print(f"  Gradio sessions held: {len(held)}")
                 if args.trace_malloc:
                     snap = _grown(snap)
             again = one_run(handle.url, models, 1.0, args.iters)
