@@ -8,7 +8,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from app import loading
-from app.page import SOURCE_UPLOAD, Page
+from app.page import SOURCE_UPLOAD, Page, viser_embed
 from app.probe import ProbeResult, probe_figure, probe_run
 from app.run import pushed, pushed_run, run_stream
 from app.samples import Sample, by_name, default_sample
@@ -225,8 +225,6 @@ class Events:
     def load(self, viser_url: str | None) -> dict:
         """A page opened: its id, and its viser view (which follows this page's runs)."""
         import uuid
-
-        from app.page import viser_embed
 
         out = {"page_id": uuid.uuid4().hex}
         if viser_url:

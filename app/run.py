@@ -301,6 +301,9 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings, *, page_id: 
                             done=True, probe=probe)
         session.finish_run(state, final)
         yield final
+        # after the page has its final update: the kept run's cost volumes move to its folder (memory-mapped;
+        # deleted with it), so it answers clicks without holding them in memory once the cache lets them go
+        state.results = {n: r.on_disk(state.out_dir / "volumes") for n, r in state.results.items()}
     finally:
         session.release_heavy()
         release_dropped_recordings()  # this run's recording (and the probe's) once dropped

@@ -380,10 +380,7 @@ class Session:
         return (pair.key, s, tuple(str(self.checkpoint_for(m)) for m in s.models), self.precision)
 
     def finish_run(self, state: RunState, final) -> None:
-        """Keep a finished run's last update (the same pair and settings will be answered from it) and move its
-        cost volumes to its folder (memory-mapped; deleted with it)."""
-        if state.out_dir is not None:
-            state.results = {n: r.on_disk(state.out_dir / "volumes") for n, r in state.results.items()}
+        """Keep a finished run's last update; the same pair and settings will be answered from it."""
         state.final = final
         self._finished[self.run_key(state.pair, state.settings)] = state.run_id
 

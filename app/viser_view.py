@@ -34,6 +34,13 @@ NONE = "(none)"
 LATEST = "latest run"
 PAGE_PATH = "/page/"
 
+# Default of the minimum-confidence slider, chosen on the 48 held-out synthetic scenes by a rule fixed first
+# (tools/confidence_threshold.py: the largest threshold that keeps >= 90 % of the pixels within 1 px): for
+# ivf_small at k = 1 and 4 grey, 0.30 keeps 96.0 % of them and drops 33.9 % of those off by more than 3 px
+# (the flying points at depth edges among them); 0.35 would keep only 43.7 %. The scale is the model's own
+# (ivf.nn.confidence), so the slider moves in steps of 0.01.
+DEFAULT_MIN_CONFIDENCE = 0.3
+
 
 def page_url(viser_url: str, page_id: str) -> str:
     """The viser page whose websocket says it belongs to the Gradio page `page_id` (viser's `?websocket=`)."""
@@ -49,12 +56,6 @@ def page_of_path(path: str | None) -> str | None:
         return None
     page = path[len(PAGE_PATH):].strip("/")
     return page if page and page.isalnum() else None
-# Default of the minimum-confidence slider, chosen on the 48 held-out synthetic scenes by a rule fixed first
-# (tools/confidence_threshold.py: the largest threshold that keeps >= 90 % of the pixels within 1 px): for
-# ivf_small at k = 1 and 4 grey, 0.30 keeps 96.0 % of them and drops 33.9 % of those off by more than 3 px
-# (the flying points at depth edges among them); 0.35 would keep only 43.7 %. The scale is the model's own
-# (ivf.nn.confidence), so the slider moves in steps of 0.01.
-DEFAULT_MIN_CONFIDENCE = 0.3
 
 
 @dataclass(frozen=True)
@@ -349,17 +350,20 @@ class ViserView:
     def stop(self) -> None:
         self.server.stop()
 
-    def labels(self, page: str | None = None) -> list[str]:
+    def _runs_of(self, page: str | None) -> list[RunScene]:
         """The kept runs, oldest first: all of them, or those page `page` ran."""
         with self._lock:
-            return [k for k, r in self.runs.items() if page is None or page in r.pages]
+            return [r for r in self.runs.values() if page is None or page in r.pages]
+
+    def labels(self, page: str | None = None) -> list[str]:
+        return [r.label for r in self._runs_of(page)]
 
     def scene_of(self, label: str | None, page: str | None = None) -> RunScene | None:
         """The run named `label` (LATEST = the newest; of page `page`'s runs when it is given), or None."""
+        if label == LATEST or label is None:
+            own = self._runs_of(page)
+            return own[-1] if own else None
         with self._lock:
-            if label == LATEST or label is None:
-                own = [r for r in self.runs.values() if page is None or page in r.pages]
-                return own[-1] if own else None
             return self.runs.get(label)
 
     def show_again(self, label: str, page: str | None = None) -> None:

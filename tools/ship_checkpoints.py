@@ -104,11 +104,7 @@ def milestone_lines(name: str, step: int, scores: dict[str, list[dict]]) -> list
              "input for choosing a checkpoint).", "",
              "| held-out set | " + " | ".join(f"k={f:g}" for f in factors) + " |", "|---|" + "---|" * len(factors)]
     for key, rows in scores.items():
-        cells = []
-        for f in factors:
-            r = next((r for r in rows if r["model"] == name and r["factor"] == f and r.get("epe") is not None), None)
-            cells.append("-" if r is None else f"{r['epe']:.2f} / {r['d1']:.1f}")
-        lines.append(f"| {sets[key]} | " + " | ".join(cells) + " |")
+        lines.append(f"| {sets[key]} | " + " | ".join(cells(rows, name, factors)) + " |")
     return lines + [""]
 
 
@@ -168,12 +164,17 @@ def table(name: str, summary: list[dict]) -> list[str]:
     lines.append("| model | " + " | ".join(f"k={f:g}" for f in factors) + " |")
     lines.append("|---|" + "---|" * len(factors))
     for m in (name, "sgbm"):
-        cells = []
-        for f in factors:
-            s = next((s for s in rows_m if s["model"] == m and s["factor"] == f), None)
-            cells.append("-" if s is None or s["epe"] is None else f"{s['epe']:.2f} / {s['d1']:.1f}")
-        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        lines.append(f"| {m} | " + " | ".join(cells(rows_m, m, factors)) + " |")
     return lines
+
+
+def cells(summary: list[dict], model: str, factors: list[float]) -> list[str]:
+    """'EPE / D1' of `model` at each k of an `ivf eval` summary ('-' where it has none)."""
+    out = []
+    for f in factors:
+        r = next((r for r in summary if r["model"] == model and r["factor"] == f and r.get("epe") is not None), None)
+        out.append("-" if r is None else f"{r['epe']:.2f} / {r['d1']:.1f}")
+    return out
 
 
 def main() -> int:
