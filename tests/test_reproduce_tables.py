@@ -20,3 +20,17 @@ def test_the_default_rows_share_one_run_and_the_others_do_not():
 def test_the_shared_run_does_not_depend_on_which_tables_are_asked_for():
     assert rt.run_folders(Path("RUNS"), ["table6"])["table6/f5"] == Path("RUNS/reproduce/default")
     assert rt.run_folders(Path("RUNS"), ["table6"])["table6/f4"] == Path("RUNS/reproduce/table6/f4")
+
+
+def test_the_report_reads_the_scores_kept_in_the_repo_not_the_run_folders(tmp_path):
+    import json
+
+    root = tmp_path / "RUNS"  # no run folders at all: a new machine
+    kept = rt.results_dir(tmp_path / "results", root, root / "reproduce" / "default", 1000)
+    kept.mkdir(parents=True)
+    (kept / "score_synth48.json").write_text(json.dumps({"summary": [{"epe": 3.456, "d1": 21.0}]}))
+    text = rt.report(root, tmp_path / "results", ["table4", "table6"], 1000)
+    rows = {line.split(" | ")[0]: line for line in text.splitlines() if line.startswith("| ")}
+    assert "| 1000/1000 | 3.46 / 21.0 | – |" in rows["| I_L' for f^cor, I_L for f^cat *"]
+    assert "| 1000/1000 | 3.46 / 21.0 |" in rows["| 5: both directions, two phases *"]
+    assert "| 0/1000 | – |" in rows["| 1: no fusion"]

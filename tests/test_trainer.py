@@ -243,6 +243,40 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     assert (tmp_path / "b" / "state_prev.pt").exists()
 
 
+def test_continue_from_a_model_checkpoint_keeps_step_schedule_and_data_order(tmp_path):
+    straight = toy_components()
+    train(toy_config(tmp_path / "a"), straight)
+    first = toy_components()
+    train(toy_config(tmp_path / "b"), first, stop_at=3)  # model.pt at step 3; then the state is lost
+    kept = tmp_path / "milestone.pt"
+    os.replace(tmp_path / "b" / "model.pt", kept)
+    again = toy_components()
+    result = train(toy_config(tmp_path / "c", continue_from=str(kept)), again)
+    assert result.step == 6 and not result.interrupted
+    state = read_state_file(tmp_path / "c" / "state.pt")
+    assert state["samples_seen"] == 12 and state["scheduler"]["last_epoch"] == 6
+    assert "continued from the model checkpoint milestone.pt" in state["history"][-1]["changes"][0]
+    log_a = [r.split(",") for r in (tmp_path / "a" / "train_log.csv").read_text().splitlines()[1:]]
+    log_c = [r.split(",") for r in (tmp_path / "c" / "train_log.csv").read_text().splitlines()[1:]]
+    assert [r[0] for r in log_c] == ["4", "5", "6"]
+    # the lr schedule goes on at step 4, re-warmed for fresh AdamW moments (1 % of the steps: here one step)
+    assert "lr re-warmed over steps 4-4" in state["history"][-1]["changes"][1]
+    assert math.isclose(float(log_c[0][3]), float(log_a[3][3]), rel_tol=1e-4)  # (the lr logged is the next step's)
+    assert [r[3] for r in log_c[1:]] == [r[3] for r in log_a[4:]]
+    # the data order goes on too: step 4's batch is the straight run's, so its loss is close, not from step 1
+    assert math.isclose(float(log_c[0][1]), float(log_a[3][1]), rel_tol=0.5)
+    assert not torch.equal(params(again.model)["stem.weight"], params(straight.model)["stem.weight"])  # fresh AdamW
+
+
+def test_continue_refuses_a_foreign_checkpoint_and_another_seed(tmp_path):
+    torch.save(ToyStereo().state_dict(), tmp_path / "bare.pt")
+    with pytest.raises(UserError, match="not a checkpoint written by ivf train"):
+        train(toy_config(tmp_path / "x", continue_from=str(tmp_path / "bare.pt")), toy_components())
+    train(toy_config(tmp_path / "b"), toy_components(), stop_at=3)
+    with pytest.raises(UserError, match="seed"):
+        train(toy_config(tmp_path / "y", seed=1, continue_from=str(tmp_path / "b" / "model.pt")), toy_components())
+
+
 def test_resume_drops_log_rows_after_the_checkpoint_and_continues(tmp_path):
     out = tmp_path / "run"
     train(toy_config(out, ckpt_every=2), toy_components(), stop_at=3)  # saved at 2 and (stop) 3

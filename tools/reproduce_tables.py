@@ -5,14 +5,16 @@
 
 Every variant is IVF small trained by one short recipe (tools/train_recipe2.py's: BatchNorm frozen, own
 correlation extractor, batch 4, 192x256, 8 iterations, bf16) from the same seed on the same corpus in the
-same order, differing only in the `--set` of its row; runs live in RUNS/reproduce/<table>/<row> and advance
-round-robin in 250-step chunks (resumable: rerun the command; a longer --steps needs a new --folder, since
-each run's OneCycle schedule spans its --steps). Each finished run is scored at k = 4, right view grey, its
-own iterations, on the 48 held-out synthetic scenes (RUNS/synthval_235x304), on the 48 held-out realistic
-ones (`--style real`, RUNS/synthreal_235x304) and on ../shared/data/stereo —
-the real scenes are measured for the report only, never to choose anything. The paper's own numbers are not
-in our notes (../shared/DESIGN.md names the tables, not their values): the column says so. Rows that build
-the same network (each table's default row) share one run.
+same order, differing only in the `--set` of its row; runs live in RUNS/reproduce/<table>/<row> and are
+trained one after the other, each to its end (resumable: rerun the command). Each finished run is scored at
+k = 4, right view grey, its own iterations, on the 48 held-out synthetic scenes (RUNS/synthval_235x304), on
+the 48 held-out realistic ones (`--style real`, RUNS/synthreal_235x304) and on ../shared/data/stereo — the
+real scenes are measured for the report only, never to choose anything. The scores go to
+docs/results/reproduce_<steps>/ in the repo (commit them): the run state lives outside the repo and may be
+lost with its machine, a finished run's scores are not, and `--report` reads only them. A longer --steps
+is a new set of runs (each run's OneCycle schedule spans its --steps) with its own results folder. The
+paper's own numbers are not in our notes (../shared/DESIGN.md names the tables, not their values): the column
+says so. Rows that build the same network (each table's default row) share one run.
 """
 from __future__ import annotations
 
@@ -29,7 +31,8 @@ from train_small_models import CORPUS, SYNTH, current_step, train_round_robin
 from ivf.models.configs import make_config
 from ivf.models.settings import apply_settings
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "stereo"
+REPO = Path(__file__).resolve().parents[1]
+REAL = REPO.parent / "shared" / "data" / "stereo"
 BASE = ["--model", "ivf", "--set", "corr.backbone=convnext_atto"]
 # table -> (what it varies, {row: (paper's label, its --set values)}); the shipped default is marked *
 TABLES: dict[str, tuple[str, dict[str, tuple[str, list[str]]]]] = {
@@ -75,10 +78,16 @@ def recipe(steps: int) -> list[str]:
             "--log-every", "10"]
 
 
-def score(run: Path, sets: dict[str, Path], steps: int, threads: int) -> None:
+def results_dir(results: Path, root: Path, run: Path, steps: int) -> Path:
+    """Where a run's scores are kept in the repo: RESULTS/reproduce_<steps>/<the run's folder under reproduce/>."""
+    return results / f"reproduce_{steps}" / run.relative_to(root / "reproduce")
+
+
+def score(run: Path, out_dir: Path, sets: dict[str, Path], steps: int, threads: int) -> None:
     ckpt = run / f"model_step{steps:06d}.pt"
+    out_dir.mkdir(parents=True, exist_ok=True)
     for name, folder in sets.items():
-        out = run / f"score_{name}.json"
+        out = out_dir / f"score_{name}.json"
         if out.exists() or not ckpt.exists() or not folder.exists():
             continue
         cmd = [sys.executable, "-m", "ivf.cli", "eval", "--data", str(folder), "--models", "ivf", "--checkpoint",
@@ -93,7 +102,7 @@ def _cell(path: Path) -> str:
     return f"{row['epe']:.2f} / {row['d1']:.1f}"
 
 
-def report(root: Path, tables: list[str], steps: int) -> str:
+def report(root: Path, results: Path, tables: list[str], steps: int) -> str:
     out = []
     folders = run_folders(root, tables)
     for t in tables:
@@ -103,8 +112,10 @@ def report(root: Path, tables: list[str], steps: int) -> str:
                 "(23) | paper |", "|---|---|---|---|---|---|"]
         for r, (label, _) in rows.items():
             run = folders[f"{t}/{r}"]
-            out.append(f"| {label} | {current_step(run)}/{steps} | {_cell(run / 'score_synth48.json')} | "
-                       f"{_cell(run / 'score_synthreal48.json')} | {_cell(run / 'score_real.json')} | "
+            kept = results_dir(results, root, run, steps)
+            done = steps if (kept / "score_synth48.json").exists() else current_step(run)
+            out.append(f"| {label} | {done}/{steps} | {_cell(kept / 'score_synth48.json')} | "
+                       f"{_cell(kept / 'score_synthreal48.json')} | {_cell(kept / 'score_real.json')} | "
                        "not in our notes |")
         out.append("")
     return "\n".join(out)
@@ -115,7 +126,8 @@ def main() -> int:
     ap.add_argument("--root", required=True, type=Path, help="RUNS: corpus, held-out set, reproduce/<table>/<row>")
     ap.add_argument("--tables", default="table4,table5,table6")
     ap.add_argument("--steps", type=int, default=1000)
-    ap.add_argument("--chunk", type=int, default=250)
+    ap.add_argument("--results", type=Path, default=REPO / "docs" / "results",
+                    help="where the finished runs' scores go (default docs/results in the repo)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--real", type=Path, default=REAL, help="the shared real scenes (report only)")
     ap.add_argument("--report", action="store_true", help="only print the tables of what is scored so far")
@@ -136,11 +148,16 @@ def main() -> int:
         runs = {key: folder for folder, key in keys.items()}
         own = {key: run_args(*key.split("/")) for key in runs}
         base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads), "--data", f"corpus:{corpus}"]
-        if train_round_robin(runs, args.steps, args.chunk, base, run_args=own, recipe_of=recipe) != 0:
-            return 1
-        for run in runs.values():
-            score(run, {"synth48": synth, "synthreal48": synthreal, "real": args.real}, args.steps, args.threads)
-    print(report(args.root, tables, args.steps))
+        sets = {"synth48": synth, "synthreal48": synthreal, "real": args.real}
+        for key, run in runs.items():  # one run to its end, scored, then the next: a lost machine loses one
+            kept = results_dir(args.results, args.root, run, args.steps)
+            if (kept / "score_synth48.json").exists():
+                continue
+            if train_round_robin({key: run}, args.steps, args.steps, base, run_args={key: own[key]},
+                                 recipe_of=recipe) != 0:
+                return 1
+            score(run, kept, sets, args.steps, args.threads)
+    print(report(args.root, args.results, tables, args.steps))
     return 0
 
 

@@ -11,7 +11,13 @@ stays frozen as in tools/train_small_models.py; a peak learning rate of 4e-4 bea
 small keeps its own ConvNeXt-atto correlation extractor (round 1: 7.90 vs 7.95 px with the shared trunk); the
 realistic half of the data did not help (round 1: 8.10 px) and stays out.
 
-Every milestone (MILESTONE steps) is evaluated between chunks on both held-out synthetic sets (plain and
+The runs advance one milestone (MILESTONE steps) at a time in turn, so each milestone lands within one
+session and its fp16 weights can be committed (tools/ship_checkpoints.py --dest assets/checkpoints/milestones).
+The run state lives outside the repo: a run directory without one continues from its committed milestone
+(`--continue-from`, default the committed milestones; `ivf train --continue`: the weights, step, schedule and
+data order go on, AdamW's moments and the random states start afresh, and the model card's history says so).
+
+Every milestone is evaluated between chunks on both held-out synthetic sets (plain and
 `--style real`) into RUN/synthval_<set>_stepNNNNNN.json: the learning curve, and the only input for choosing
 a checkpoint. The real scenes are measured once, at the end, for the report.
 """
@@ -36,6 +42,11 @@ RUNS = {
     "igev_sym": ["--model", "igev", "--symmetric"],
 }
 
+MILESTONES = Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / "milestones"
+# each run's committed milestone (tools/ship_checkpoints.py's names) under MILESTONES
+MILESTONE_FILES = {"ivf": "ivf_small.pt", "igev": "igev_small.pt", "mc": "mc_small.pt", "mc+a": "mca_small.pt",
+                   "igev_sym": "igev_sym/igev_small.pt"}
+
 
 def recipe(steps: int) -> list[str]:
     keep = ",".join(str(s) for s in range(MILESTONE, steps + 1, MILESTONE))
@@ -48,9 +59,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", required=True, type=Path, help="RUNS: corpora, held-out sets, recipe2/<run>_small")
     ap.add_argument("--steps", type=int, default=30000)
-    ap.add_argument("--chunk", type=int, default=250)
+    ap.add_argument("--chunk", type=int, default=MILESTONE, help="steps a run advances before the next one's turn")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--models", default=",".join(RUNS), help=f"comma-separated of {', '.join(RUNS)}")
+    ap.add_argument("--continue-from", default=str(MILESTONES), metavar="DIR",
+                    help="committed milestones a run without a training state continues from (default "
+                         "assets/checkpoints/milestones; '' to start such runs from scratch)")
     args = ap.parse_args()
     names = [n for n in args.models.split(",") if n]
     if any(n not in RUNS for n in names):
@@ -64,8 +78,10 @@ def main() -> int:
             return 1
     base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads), "--data", f"corpus:{corpus}"]
     runs = {n: args.root / "recipe2" / f"{n}_small" for n in names}
+    kept = {n: Path(args.continue_from) / MILESTONE_FILES[n] for n in names} if args.continue_from else {}
     status = train_round_robin(runs, args.steps, args.chunk, base, sets, args.threads,
-                               run_args={n: RUNS[n] for n in names}, recipe_of=recipe)
+                               run_args={n: RUNS[n] for n in names}, recipe_of=recipe,
+                               continue_from={n: p for n, p in kept.items() if p.is_file()})
     for n in names:  # catch up on milestones a stopped driver missed
         evaluate_milestones(RUNS[n][1], runs[n], sets, args.threads)
     return status

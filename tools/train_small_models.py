@@ -87,24 +87,39 @@ def evaluate_milestones(model: str, run: Path, synth: Path | dict[str, Path], th
                       f"failed", flush=True)
 
 
+def has_state(run: Path) -> bool:
+    return (run / "state.pt").exists() or (run / "state_prev.pt").exists()
+
+
+def checkpoint_step(path: Path) -> int:
+    """The step a model checkpoint written by ivf train was saved at (its meta)."""
+    from ivf.models.checkpoint import read_checkpoint
+
+    return int(read_checkpoint(path).meta.get("steps") or 0)
+
+
 def train_round_robin(runs: dict[str, Path], steps: int, chunk: int, base: list[str],
                       synth: Path | dict[str, Path] | None = None, threads: int = 2, *,
-                      run_args: dict[str, list[str]] | None = None, recipe_of=recipe) -> int:
+                      run_args: dict[str, list[str]] | None = None, recipe_of=recipe,
+                      continue_from: dict[str, Path] | None = None) -> int:
     """Advance the runs (key -> run dir) in chunks, always the one furthest behind, until all reach `steps`.
 
     A key is the model name unless `run_args` gives that run's own options (its --model and any recipe
     variant); `recipe_of(steps)` gives the shared options. With `synth`, each run's kept milestones are
-    evaluated on those held-out scenes after every chunk.
+    evaluated on those held-out scenes after every chunk. A run whose directory holds no training state but
+    that has a model checkpoint in `continue_from` (e.g. its committed fp16 milestone) goes on from that
+    checkpoint's step (`ivf train --continue`) instead of starting again.
     """
-    run_args = run_args or {}
+    run_args, continue_from = run_args or {}, continue_from or {}
     while True:
-        done = {m: current_step(run) for m, run in runs.items()}
+        fresh = {m: continue_from[m] for m in runs if m in continue_from and not has_state(runs[m])}
+        done = {m: checkpoint_step(fresh[m]) if m in fresh else current_step(run) for m, run in runs.items()}
         behind = [m for m in runs if done[m] < steps]
         if not behind:
             return 0
         m = min(behind, key=lambda k: done[k])
         target = min(steps, (done[m] // chunk + 1) * chunk)
-        own = run_args.get(m, ["--model", m])
+        own = run_args.get(m, ["--model", m]) + (["--continue", str(fresh[m])] if m in fresh else [])
         cmd = base + own + ["--out", str(runs[m]), "--resume", "--stop-at", str(target)] + recipe_of(steps)
         print(f"[{Path(sys.argv[0]).stem} {time.strftime('%Y-%m-%d %H:%M:%S')}] {m}: step {done[m]} -> {target} "
               f"of {steps} ({runs[m].name})", flush=True)

@@ -45,6 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out (starts from scratch when it holds no state)")
     parser.add_argument("--init", default=None, metavar="CKPT", help="warm-start weights (ours or official)")
+    parser.add_argument("--continue", dest="continue_from", default=None, metavar="CKPT",
+                        help="when --out holds no training state, continue the run a model checkpoint of ivf train "
+                             "came from (e.g. a committed fp16 milestone): its weights, step and data order; "
+                             "AdamW moments and random states start afresh")
     parser.add_argument("--workers", type=int, default=0, help="data-loader worker processes (default 0)")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default: all cores, split among local processes)")
@@ -71,8 +75,8 @@ def config_from_args(args: argparse.Namespace):
         model=args.model, size=args.size, data=args.data, steps=args.steps, out=args.out, batch=args.batch,
         crop=tuple(args.crop), iters=args.iters, lr=args.lr, precision=args.precision, ckpt_every=args.ckpt_every,
         keep_at=tuple(args.keep_at), resume=args.resume, init=args.init, workers=args.workers,
-        threads=args.threads, seed=args.seed, log_every=args.log_every, device=args.device,
-        progress=not args.no_progress, settings=tuple(args.settings), batchnorm=args.batchnorm,
+        continue_from=args.continue_from, threads=args.threads, seed=args.seed, log_every=args.log_every,
+        device=args.device, progress=not args.no_progress, settings=tuple(args.settings), batchnorm=args.batchnorm,
         degrade_right=not args.symmetric)
 
 

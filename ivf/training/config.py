@@ -24,8 +24,8 @@ PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 LOCKED_FIELDS = frozenset({"model", "size", "weight_decay", "adam_eps", "seed", "settings"})
 # `steps` and `lr` may change on resume: the schedule is then rebuilt for them (see trainer.make_scheduler).
 OPERATIONAL_FIELDS = frozenset({
-    "out", "steps", "resume", "init", "workers", "threads", "log_every", "ckpt_every", "keep_at", "device",
-    "progress",
+    "out", "steps", "resume", "init", "continue_from", "workers", "threads", "log_every", "ckpt_every",
+    "keep_at", "device", "progress",
 })
 
 
@@ -64,6 +64,7 @@ class TrainConfig:
     log_every: int = 10
     resume: bool = False
     init: str | None = None
+    continue_from: str | None = None  # --continue CKPT: resume from a model checkpoint when --out has no state
     workers: int = 0
     threads: int | None = None
     device: str = "cpu"

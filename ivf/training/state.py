@@ -112,6 +112,49 @@ def load_training_state(out_dir: str | Path) -> dict[str, Any] | None:
     return None
 
 
+def state_from_checkpoint(path: str | Path, config: Any) -> dict[str, Any]:
+    """A training state rebuilt from a model checkpoint that `ivf train` wrote (`model.pt`, a kept
+    `model_stepNNNNNN.pt`, or the fp16 copy committed at a milestone): what `--continue CKPT` resumes when the
+    run's own state is gone (its state lives outside the repo; the committed weights survive a new machine).
+
+    The weights, step, samples seen (so the data order goes on where it stopped), wall time and recipe history
+    come from the checkpoint's meta; the learning-rate schedule is rebuilt at that step. What a model file does
+    not hold starts afresh and is written into the run's history: AdamW's moments, the random states, and
+    (for an fp16 copy) the weights' low bits. `config` is the new run's TrainConfig; the checkpoint's locked
+    fields (model, size, seed, settings) must match it, as on --resume.
+    """
+    from ivf.models.checkpoint import read_checkpoint
+
+    ckpt = read_checkpoint(path)
+    meta = ckpt.meta
+    missing = [k for k in ("steps", "samples_seen", "seed", "size") if k not in meta]
+    if ckpt.arch is None or missing:
+        raise UserError(f"--continue {path}: not a checkpoint written by ivf train (no {', '.join(missing) or 'arch'} "
+                        "in its meta); warm-start from it with --init instead")
+    if meta.get("batchnorm") == "auto" and meta.get("init"):
+        raise UserError(f"--continue {path}: its run froze the BatchNorm2d layers its --init filled, which the "
+                        "checkpoint does not record; continue that run from its state (--resume) or start anew")
+    old = type(config).from_dict({
+        **config.to_dict(), "model": meta.get("model", ckpt.arch), "size": meta["size"], "seed": int(meta["seed"]),
+        "settings": tuple(meta.get("settings") or ()), "steps": int(meta.get("schedule_steps") or config.steps),
+        "batch": int(meta.get("batch", config.batch)), "crop": tuple(meta.get("crop", config.crop)),
+        "iters": meta.get("iters", config.iters), "lr": float(meta.get("lr", config.lr)),
+        "precision": config.precision if meta.get("precision") == config.resolved_precision else meta.get(
+            "precision", config.precision), "batchnorm": meta.get("batchnorm", "frozen"),
+        "degrade_right": bool(meta.get("degrade_right", True))})
+    step = int(meta["steps"])
+    weights = {k: v.float() if v.is_floating_point() else v for k, v in ckpt.state_dict.items()}
+    half = any(v.dtype == torch.float16 for v in ckpt.state_dict.values())
+    note = (f"continued from the model checkpoint {Path(path).name} (its data: {meta.get('data')}): AdamW moments "
+            "and random states start afresh" + (", weights from fp16" if half else ""))
+    return {"format": STATE_FORMAT, "version": STATE_VERSION, "step": step,
+            "samples_seen": int(meta["samples_seen"]), "wall_s": float(meta.get("wall_s", 0.0)),
+            "last_loss": meta.get("final_loss"), "config": old.to_dict(), "model": weights, "optimizer": None,
+            "scheduler": None, "scaler": None, "rng": [], "world_size": int(meta.get("world_size", 1)),
+            "dataset_len": None, "history": list(meta.get("history") or []) + [{"step": step, "changes": [note]}],
+            "frozen_bn": None}
+
+
 class CsvLog:
     """`train_log.csv`: one row per logged step (step, mean loss, mean EPE, lr, seconds per step, wall time in s).
 

@@ -56,9 +56,11 @@ from ivf.training.state import (
     load_training_state,
     restore_rng,
     save_training_state,
+    state_from_checkpoint,
 )
 
 MODEL_NAME = "model.pt"
+WARMUP_PCT, LR_DIV = 0.01, 25.0  # OneCycle's warm-up share of the steps and its starting lr divisor (IGEV's)
 LossFn = Callable[..., tuple[torch.Tensor, dict[str, Any]]]
 SaveModelFn = Callable[[Path, nn.Module, dict[str, Any]], None]
 
@@ -158,8 +160,8 @@ def freeze_batchnorm2d(model: nn.Module, names: list[str] | None = None) -> None
 def make_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig, at_step: int = 0):
     """IGEV's OneCycleLR (max_lr=lr, total steps+100, 1 % warm-up, linear anneal), advanced to `at_step`."""
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
-        optimizer, max_lr=config.lr, total_steps=config.steps + 100, pct_start=0.01, cycle_momentum=False,
-        anneal_strategy="linear")
+        optimizer, max_lr=config.lr, total_steps=config.steps + 100, pct_start=WARMUP_PCT, cycle_momentum=False,
+        anneal_strategy="linear", div_factor=LR_DIV)
     with warnings.catch_warnings():  # "scheduler.step() before optimizer.step()" is expected here
         warnings.simplefilter("ignore")
         for _ in range(at_step):
@@ -303,6 +305,8 @@ class Trainer:
         self.history: list[dict[str, Any]] = []
         self.recent_losses: deque[float] = deque(maxlen=100)
         self._rng_per_rank: list[dict[str, Any]] | None = None
+        # a continuation from a model file re-warms the lr: {"at": step continued from, "steps": ramp length}
+        self.rewarm: dict[str, int] | None = None
         if prior is None:
             self.scheduler = make_scheduler(self.optimizer, config)
             self.frozen_bn = batchnorm2d_names(self.model, config.batchnorm)
@@ -334,17 +338,22 @@ class Trainer:
         return prior
 
     def _read_prior_file(self) -> dict[str, Any] | None:
+        cfg = self.config
         has_state = (self.out / STATE_NAME).exists() or (self.out / PREV_STATE_NAME).exists()
-        if not self.config.resume:
-            if has_state:
-                raise UserError(f"{self.out} already holds a training state: pass --resume to continue it, "
-                                "or choose another --out")
-            return None
-        prior = load_training_state(self.out)
-        if prior is None:
+        if has_state and not cfg.resume:
+            raise UserError(f"{self.out} already holds a training state: pass --resume to continue it, "
+                            "or choose another --out")
+        prior = load_training_state(self.out) if cfg.resume else None
+        if prior is not None:
+            for option, given in (("--init", cfg.init), ("--continue", cfg.continue_from)):
+                if given:
+                    self.say(f"{option} is ignored when resuming: the weights come from the training state")
+        elif cfg.continue_from:
+            prior = state_from_checkpoint(cfg.continue_from, cfg)
+            self.say(f"no training state in {self.out}: continuing from {cfg.continue_from} at step "
+                     f"{prior['step']} (AdamW moments and random states start afresh)")
+        elif cfg.resume:
             self.say(f"no training state in {self.out}: starting from scratch")
-        elif self.config.init:
-            self.say("--init is ignored when resuming: the weights come from the training state")
         return prior
 
     def _load_prior(self, prior: dict[str, Any]) -> None:
@@ -356,8 +365,12 @@ class Trainer:
         if changed:
             self.say("resuming with changes (the continuation is no longer exact): " + "; ".join(changed))
         self.model.load_state_dict(prior["model"])
-        # the layers frozen at step 0 stay frozen (states from before the choice froze every BatchNorm2d)
-        self.frozen_bn = list(prior.get("frozen_bn", batchnorm2d_names(self.model, "frozen")))
+        # the layers frozen at step 0 stay frozen (states from before the choice froze every BatchNorm2d; a
+        # continuation from a model file: its policy, "auto" of a from-scratch run having frozen none)
+        frozen = prior.get("frozen_bn", batchnorm2d_names(self.model, "frozen"))
+        if frozen is None:
+            frozen = batchnorm2d_names(self.model, "train" if old.batchnorm == "auto" else old.batchnorm)
+        self.frozen_bn = list(frozen)
         self.step, self.samples_seen = int(prior["step"]), int(prior["samples_seen"])
         self.history = list(prior.get("history", []))
         if old.steps != self.config.steps:  # an operational field, so not among `changed`, but it reshapes the lr
@@ -369,7 +382,14 @@ class Trainer:
             self.recent_losses.append(float(prior["last_loss"]))
         self.last_saved_step = self.step
         same_schedule = (old.lr, old.steps) == (self.config.lr, self.config.steps)
-        if same_schedule:
+        self.rewarm = prior.get("rewarm")
+        if prior["optimizer"] is None:  # a continuation from a model file: fresh moments, the schedule at its step
+            self.scheduler = make_scheduler(self.optimizer, self.config, at_step=min(self.step, self.config.steps))
+            # fresh AdamW moments at full lr would jolt the weights: ramp up again as OneCycle did at step 0
+            self.rewarm = {"at": self.step, "steps": max(1, round(WARMUP_PCT * self.config.steps))}
+            self.history[-1]["changes"].append(f"lr re-warmed over steps {self.step + 1}-"
+                                               f"{self.step + self.rewarm['steps']} (from 1/{LR_DIV:g})")
+        elif same_schedule:
             self.scheduler = make_scheduler(self.optimizer, self.config)
             self.optimizer.load_state_dict(prior["optimizer"])
             self.scheduler.load_state_dict(prior["scheduler"])
@@ -384,10 +404,10 @@ class Trainer:
         rng = prior.get("rng") or []
         if len(rng) == self.ctx.world_size and int(prior.get("world_size", 1)) == self.ctx.world_size:
             self._rng_per_rank = rng
-        else:
+        elif rng:  # (a continuation from a model file has none and has said so)
             self.say(f"the state was written by {len(rng)} process(es), this run has {self.ctx.world_size}: "
                      "random states are reseeded (the data order continues)")
-        if int(prior.get("dataset_len", -1)) != len(self.components.dataset):
+        if prior.get("dataset_len") is not None and int(prior["dataset_len"]) != len(self.components.dataset):
             self.say(f"the data set has {len(self.components.dataset)} items, the state's had "
                      f"{prior.get('dataset_len')}: the sample order differs from the original run's")
 
@@ -414,7 +434,8 @@ class Trainer:
     def _meta(self) -> dict[str, Any]:
         cfg = self.config
         return {
-            "data": cfg.data, "steps": self.step, "batch": cfg.batch, "world_size": self.ctx.world_size,
+            "model": cfg.model, "data": cfg.data, "steps": self.step, "batch": cfg.batch,
+            "world_size": self.ctx.world_size,
             "crop": list(cfg.crop), "iters": self.iters, "lr": cfg.lr, "precision": self.precision,
             "seed": cfg.seed, "size": cfg.size, "samples_seen": self.samples_seen, "wall_s": round(self.wall_s, 3),
             "hardware": hardware_string(self.ctx, self.threads), "final_loss": self.last_loss,
@@ -442,7 +463,7 @@ class Trainer:
                 "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(),
                 "rng": rng_all, "world_size": self.ctx.world_size, "dataset_len": len(self.components.dataset),
-                "history": self.history, "frozen_bn": self.frozen_bn,
+                "history": self.history, "frozen_bn": self.frozen_bn, "rewarm": self.rewarm,
             })
             self.components.save_model(self.out / MODEL_NAME, self.model, self._meta())
             if self.step in self.config.keep_at:
@@ -471,10 +492,24 @@ class Trainer:
                 f"the {what} became {loss_v if what == 'loss' else norm_v} at step {self.step + 1}: training "
                 f"stopped before updating the weights; {kept}. Resume it (--resume) with a lower --lr "
                 f"(now {self.config.lr:g}) or with --precision fp32 (now {self.precision}).")
+        self._apply_rewarm(self.step + 1)
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.scheduler.step()
         return loss_v, epe_v, stop_v > 0
+
+    def lr_factor(self, n: int) -> float:
+        """The re-warm's factor on the scheduled lr of step n (1-based): 1/LR_DIV right after a continuation,
+        rising linearly to 1 over the ramp; 1 for every other run and step."""
+        if self.rewarm is None or n <= self.rewarm["at"]:
+            return 1.0
+        return min(1.0, 1 / LR_DIV + (1 - 1 / LR_DIV) * (n - self.rewarm["at"] - 1) / self.rewarm["steps"])
+
+    def _apply_rewarm(self, n: int) -> None:
+        factor = self.lr_factor(n)
+        if factor < 1.0:
+            for group, scheduled in zip(self.optimizer.param_groups, self.scheduler.get_last_lr()):
+                group["lr"] = scheduled * factor
 
     def run(self, stop_at: int | None = None,
             on_step: Callable[[Trainer, dict[str, float]], None] | None = None) -> TrainResult:
@@ -510,7 +545,7 @@ class Trainer:
                     sums["loss"] += loss_v
                     sums["epe"] += epe_v
                     sums["n"] += 1
-                    lr = self.scheduler.get_last_lr()[0]
+                    lr = self.scheduler.get_last_lr()[0] * self.lr_factor(self.step + 1)
                     bar.set_postfix(loss=f"{loss_v:.3f}", epe=f"{epe_v:.3f}", lr=f"{lr:.2e}",
                                     s_step=f"{step_s:.2f}", refresh=False)
                     bar.update(1)

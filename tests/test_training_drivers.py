@@ -1,0 +1,36 @@
+"""tools/train_small_models.train_round_robin: the order of the chunks and continuing from committed weights."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+import train_small_models as tsm  # noqa: E402
+
+
+def fake_trainer(calls: list[list[str]]):
+    """subprocess.run stand-in: records the command and writes the log row of the step it stops at."""
+    def run(cmd, *args, **kwargs):
+        calls.append(cmd)
+        out = Path(cmd[cmd.index("--out") + 1])
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "state.pt").write_bytes(b"")
+        (out / "train_log.csv").write_text(f"step,loss\n{cmd[cmd.index('--stop-at') + 1]},1\n")
+        return subprocess.CompletedProcess(cmd, 0)
+    return run
+
+
+def test_a_run_without_state_continues_from_its_checkpoint_and_the_others_catch_up(tmp_path, monkeypatch):
+    calls: list[list[str]] = []
+    monkeypatch.setattr(tsm.subprocess, "run", fake_trainer(calls))
+    monkeypatch.setattr(tsm, "checkpoint_step", lambda path: 2000)
+    milestone = tmp_path / "ivf_small.pt"
+    runs = {"ivf": tmp_path / "ivf_small", "igev": tmp_path / "igev_small"}
+    status = tsm.train_round_robin(runs, 4000, 2000, ["ivf", "train"], continue_from={"ivf": milestone},
+                                   recipe_of=lambda steps: [])
+    assert status == 0
+    targets = [(c[c.index("--model") + 1], c[c.index("--stop-at") + 1], "--continue" in c) for c in calls]
+    # igev starts from scratch (0 -> 2000), ivf goes on from its milestone (2000 -> 4000, with --continue once)
+    assert targets == [("igev", "2000", False), ("ivf", "4000", True), ("igev", "4000", False)]
+    assert calls[1][calls[1].index("--continue") + 1] == str(milestone)
