@@ -42,6 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     limits.add_argument("--out", type=Path, default=None, help="where runs (.rrd, PFM, PLY) go (default: a temp dir)")
     limits.add_argument("--max-pixels", type=int, default=640_000, help="downscale larger images (default 640000)")
     limits.add_argument("--max-upload-mb", type=int, default=25, help="upload size limit in MB (default 25)")
+    limits.add_argument("--cache-mb", type=int, default=1024,
+                        help="memory for finished results that a repeated Run or a pixel click reuses (default 1024)")
     parser.add_argument("--open-browser", action="store_true", help="open the page in a browser")
 
 
@@ -144,7 +146,7 @@ def start_app(args: argparse.Namespace, *, block: bool = False, session_kwargs: 
     session = Session(out, device=args.device, size=args.size, precision=args.precision,
                       checkpoints=_parse_checkpoints(args.checkpoint), viewer_url=viewer_url,
                       max_pixels=args.max_pixels, max_upload_bytes=args.max_upload_mb * 2**20,
-                      **(session_kwargs or {}))
+                      cache_bytes=args.cache_mb * 2**20, **(session_kwargs or {}))
     session.preload(DEFAULT_MODELS, phase2_start=DEFAULT_PHASE2)  # build in the background: the first Run is quicker
     viser_view = _start_viser(args, out / "exports", hub)
     session.viser = viser_view

@@ -5,9 +5,11 @@ the number of distinct runs (its result cache is bounded by bytes, its runs by c
 usage: .venv/bin/python benchmarks/app_load.py [--clients 8] [--rounds 3] [--models sgbm,ivf] [--iters 8]
            [--threads 2] [--cache-mb 1024]
 
-The app is started in this process (real models, shipped weights, no live Rerun viewer, no viser), so the
-RSS printed is the server's. Prints per round: wall time, slowest first update (what a queued user waits
-before seeing anything), RSS after the round, and the ratio to the RSS after the first run.
+The app (real models, shipped weights, no live Rerun viewer, no viser) runs as `ivf app` in a process of
+its own (`--server process`, the default: the RSS printed is the server's alone, as a user runs it) or in
+this one (`--server thread`: the gradio_client clients' memory is then counted too; `--trace-malloc` needs
+it). Prints per round: wall time, slowest first update (what a queued user waits before seeing anything),
+RSS after the round, and the ratio to the RSS after the first run.
 """
 from __future__ import annotations
 
@@ -21,11 +23,47 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def rss_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
+def rss_mb(pid: int | str = "self") -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+class ServerProcess:
+    """`ivf app` in a child process on a free port; `url`, `pid`, `close()`."""
+
+    def __init__(self, out: str, threads: int, cache_mb: int, timeout_s: float = 300.0):
+        import socket
+        import subprocess
+        import urllib.request
+
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        self.url = f"http://127.0.0.1:{port}/"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "ivf.cli", "app", "--port", str(port), "--no-rerun", "--no-viser", "--out", out,
+             "--threads", str(threads), "--cache-mb", str(cache_mb)], stdout=subprocess.DEVNULL)
+        self.pid = self.proc.pid
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"ivf app exited with {self.proc.returncode} before serving")
+            try:
+                urllib.request.urlopen(self.url, timeout=2).close()
+                return
+            except OSError:
+                time.sleep(0.5)
+        self.close()
+        raise RuntimeError(f"ivf app did not answer at {self.url} within {timeout_s:.0f} s")
+
+    def close(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=30)
+        except Exception:  # noqa: BLE001 - a server that ignores SIGTERM is killed
+            self.proc.kill()
 
 
 def one_run(url: str, models: list[str], factor: float, iters: int) -> dict:
@@ -71,22 +109,32 @@ def main(argv=None) -> int:
     ap.add_argument("--iters", type=int, default=8)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cache-mb", type=int, default=1024)
+    ap.add_argument("--server", choices=("process", "thread"), default="process",
+                    help="the app in its own process (default) or in this one")
     ap.add_argument("--trace-malloc", action="store_true",
-                    help="also print the Python allocation sites that grew most in each round (tracemalloc)")
+                    help="also print the Python allocation sites that grew most in each round (tracemalloc; "
+                         "with --server thread)")
     args = ap.parse_args(argv)
+    if args.trace_malloc and args.server != "thread":
+        ap.error("--trace-malloc traces this process: use it with --server thread")
     if args.trace_malloc:
         import tracemalloc
 
         tracemalloc.start(8)
-    from app.cli import parse, start_app
-
     models = args.models.split(",")
     with tempfile.TemporaryDirectory() as tmp:
-        ns = parse(["--port", "0", "--no-rerun", "--no-viser", "--out", tmp, "--threads", str(args.threads)])
-        handle = start_app(ns, session_kwargs={"cache_bytes": args.cache_mb * 2**20})
+        if args.server == "process":
+            handle = ServerProcess(tmp, args.threads, args.cache_mb)
+            pid = handle.pid
+        else:
+            from app.cli import parse, start_app
+
+            ns = parse(["--port", "0", "--no-rerun", "--no-viser", "--out", tmp, "--threads", str(args.threads),
+                        "--cache-mb", str(args.cache_mb)])
+            handle, pid = start_app(ns), "self"
         try:
             base = one_run(handle.url, models, 1.0, args.iters)
-            rss0 = rss_mb()
+            rss0 = rss_mb(pid)
             print(f"after the first run: RSS {rss0:.0f} MB (EPE {base['epe']})")
             print("| round | runs | wall s | slowest first update s | all done, EPE finite | RSS MB | RSS / first |")
             print("|---|---|---|---|---|---|---|")
@@ -102,11 +150,11 @@ def main(argv=None) -> int:
                     if "error" in x:
                         print(f"  k = {x['factor']}: {x['error']}")
                 ok &= good
-                rss = rss_mb()
+                rss = rss_mb(pid)
                 print(f"| {r + 1} | {len(res)} | {time.perf_counter() - t:.1f} | "
                       f"{max(x['first_s'] or float('nan') for x in res):.2f} | {'yes' if good else 'NO'} | {rss:.0f} | "
                       f"{rss / rss0:.2f} |")
-                held = getattr(getattr(handle.demo, "state_holder", None), "session_data", None)
+                held = getattr(getattr(getattr(handle, "demo", None), "state_holder", None), "session_data", None)
                 if held is not None:  # Gradio keeps a SessionState (page config + last outputs) per session
                     print(f"  Gradio sessions held: {len(held)}")
                 if args.trace_malloc:
@@ -114,7 +162,9 @@ def main(argv=None) -> int:
             again = one_run(handle.url, models, 1.0, args.iters)
             same = again["epe"] == base["epe"]
             print(f"the first settings again: EPE {'identical' if same else 'DIFFERENT'} ({again['epe']})")
-            print(f"session cache: {len(handle.session.cache)} results, {handle.session.cache.nbytes / 2**20:.0f} MB")
+            if args.server == "thread":
+                cache = handle.session.cache
+                print(f"session cache: {len(cache)} results, {cache.nbytes / 2**20:.0f} MB")
         finally:
             handle.close()
     return 0 if ok and same else 1

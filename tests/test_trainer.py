@@ -121,10 +121,13 @@ def test_config_rejects_bad_values(tmp_path, bad):
         toy_config(tmp_path, **bad)
 
 
-def test_config_roundtrip_and_precision(tmp_path):
+def test_config_roundtrip_and_precision(tmp_path, monkeypatch):
     cfg = toy_config(tmp_path, keep_at=(2, 4), precision="auto")
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    monkeypatch.setattr("ivf.models.base.cpu_has_native_bf16", lambda: True)
     assert cfg.resolved_precision == "bf16"
+    monkeypatch.setattr("ivf.models.base.cpu_has_native_bf16", lambda: False)  # bf16 emulated: fp32 is faster
+    assert cfg.resolved_precision == "fp32"
     assert replace(cfg, device="cuda").resolved_precision == "fp16"
     locked, recipe = replace(cfg, seed=1, batch=8, workers=3).differences(cfg)
     assert locked == ["seed: 666 -> 1"] and recipe == ["batch: 2 -> 8"]

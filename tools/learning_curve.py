@@ -1,13 +1,15 @@
 """Learning curves of the like-for-like runs (issue 14): held-out synthetic EPE against training steps.
 
-    .venv/bin/python tools/learning_curve.py --root RUNS [--out tools/screenshots/learning_curve.png]
-        [--reference plain=RUNS/shipped_ref/synthval.json --reference real=RUNS/shipped_ref/synthreal.json]
+    .venv/bin/python tools/learning_curve.py [--results docs/results/recipe2] [--root RUNS]
+        [--out tools/screenshots/learning_curve.png] [--reference plain=JSON --reference real=JSON]
 
-Reads every milestone evaluation the training driver wrote (RUNS/recipe2/<run>_small/synthval_<set>_stepNNNNNN
-.json, tools/train_recipe2.py) and plots mean EPE at k = 1 and k = 4 (right view grey) per run, one panel per
-(held-out set, k); prints the same numbers as a markdown table. Only held-out synthetic scenes: the real ones
-are measured once, at the end, for the report. --reference SET=JSON adds the shipped `ivf_small` (an `ivf eval`
-JSON on that held-out set) as a flat line: the mark a new run has to pass.
+Reads every milestone evaluation the training driver kept (docs/results/recipe2/<run>_small/
+synthval_<set>_stepNNNNNN.json in the repo, tools/train_recipe2.py; with --root also RUNS/recipe2/<run>_small/)
+and plots mean EPE at k = 1 and k = 4 (right view grey) per run, one panel per (held-out set, k); prints the
+same numbers as a markdown table. Only held-out synthetic scenes: the real ones are measured once, at the
+end, for the report. --reference SET=JSON adds the shipped `ivf_small` (an `ivf eval`
+JSON on that held-out set) as a flat line: the mark a new run has to pass (default: the committed
+docs/results/shipped_ref/synthval.json and synthreal.json, where present).
 """
 from __future__ import annotations
 
@@ -20,10 +22,14 @@ from pathlib import Path
 STEP = re.compile(r"synthval_(?P<set>[a-z]+)_step(?P<step>\d{6})\.json$")
 
 
-def curves(root: Path) -> dict[tuple[str, str], dict[str, dict[int, float]]]:
-    """{(set, k): {run: {step: EPE}}} from the runs under root/recipe2."""
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "docs" / "results"
+
+
+def curves(*folders: Path) -> dict[tuple[str, str], dict[str, dict[int, float]]]:
+    """{(set, k): {run: {step: EPE}}} from the <run>_small folders under each of `folders`."""
     out: dict[tuple[str, str], dict[str, dict[int, float]]] = {}
-    for run in sorted((root / "recipe2").glob("*_small")):
+    for run in sorted(r for folder in folders for r in folder.glob("*_small")):
         for path in run.glob("synthval_*_step*.json"):
             m = STEP.search(path.name)
             if not m:
@@ -48,17 +54,19 @@ def reference(specs: list[str], model: str = "ivf") -> dict[tuple[str, str], flo
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--root", required=True, type=Path)
+    ap.add_argument("--results", type=Path, default=RESULTS / "recipe2", help="the committed milestone scores")
+    ap.add_argument("--root", type=Path, default=None, help="RUNS: also read RUNS/recipe2/<run>_small/")
     ap.add_argument("--out", type=Path, default=Path("tools/screenshots/learning_curve.png"))
     ap.add_argument("--reference", action="append", default=[], metavar="SET=JSON",
                     help="the shipped ivf_small's `ivf eval` JSON on held-out set SET (plain, real): a flat line")
     args = ap.parse_args()
     from ivf.evaluation.plots import line_plot
 
-    data = curves(args.root)
-    ref = reference(args.reference)
+    data = curves(args.results, *([args.root / "recipe2"] if args.root else []))
+    shipped = {"plain": RESULTS / "shipped_ref" / "synthval.json", "real": RESULTS / "shipped_ref" / "synthreal.json"}
+    ref = reference(args.reference or [f"{k}={p}" for k, p in shipped.items() if p.exists()])
     if not data:
-        print(f"no milestone evaluations under {args.root / 'recipe2'} yet")
+        print(f"no milestone evaluations under {args.results} yet")
         return 1
     steps = sorted({s for by_run in data.values() for pts in by_run.values() for s in pts})
     panels = []

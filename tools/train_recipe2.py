@@ -18,8 +18,9 @@ The run state lives outside the repo: a run directory without one continues from
 data order go on, AdamW's moments and the random states start afresh, and the model card's history says so).
 
 Every milestone is evaluated between chunks on both held-out synthetic sets (plain and
-`--style real`) into RUN/synthval_<set>_stepNNNNNN.json: the learning curve, and the only input for choosing
-a checkpoint. The real scenes are measured once, at the end, for the report.
+`--style real`) into RUN/synthval_<set>_stepNNNNNN.json, its summary copied to
+docs/results/recipe2/<run>_small/ (commit it): the learning curve, and the only input for choosing a
+checkpoint. The real scenes are measured once, at the end, for the report.
 """
 from __future__ import annotations
 
@@ -43,6 +44,7 @@ RUNS = {
 }
 
 MILESTONES = Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / "milestones"
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "recipe2"  # the milestones' scores, committed
 # each run's committed milestone (tools/ship_checkpoints.py's names) under MILESTONES
 MILESTONE_FILES = {"ivf": "ivf_small.pt", "igev": "igev_small.pt", "mc": "mc_small.pt", "mc+a": "mca_small.pt",
                    "igev_sym": "igev_sym/igev_small.pt"}
@@ -81,9 +83,9 @@ def main() -> int:
     kept = {n: Path(args.continue_from) / MILESTONE_FILES[n] for n in names} if args.continue_from else {}
     status = train_round_robin(runs, args.steps, args.chunk, base, sets, args.threads,
                                run_args={n: RUNS[n] for n in names}, recipe_of=recipe,
-                               continue_from={n: p for n, p in kept.items() if p.is_file()})
+                               continue_from={n: p for n, p in kept.items() if p.is_file()}, keep=RESULTS)
     for n in names:  # catch up on milestones a stopped driver missed
-        evaluate_milestones(RUNS[n][1], runs[n], sets, args.threads)
+        evaluate_milestones(RUNS[n][1], runs[n], sets, args.threads, RESULTS)
     return status
 
 

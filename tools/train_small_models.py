@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import shutil
 import subprocess
 import sys
@@ -65,9 +66,19 @@ def parse_extend(text: str) -> dict[str, int]:
     return out
 
 
-def evaluate_milestones(model: str, run: Path, synth: Path | dict[str, Path], threads: int) -> None:
+def keep_summary(src: Path, dest: Path) -> None:
+    """Copy an `ivf eval` JSON's summary (not its per-scene rows) to `dest`, e.g. into the repo's results."""
+    if src.exists() and not dest.exists():
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        dest.write_text(json.dumps({"summary": json.loads(src.read_text())["summary"]}, indent=1) + "\n")
+
+
+def evaluate_milestones(model: str, run: Path, synth: Path | dict[str, Path], threads: int,
+                        keep: Path | None = None) -> None:
     """`ivf eval` on the held-out synthetic scenes of every milestone the trainer kept (RUN/model_stepNNNNNN.pt)
     that has no RUN/synthval_stepNNNNNN.json yet (with several sets {name: folder}: synthval_<name>_step...).
+    With `keep`, each score's summary is also copied to KEEP/<run folder name>/ (in the repo: the run state
+    lives outside it and may be lost with its machine, the committed scores are not).
 
     Run between training chunks, so it never shares the cores with a trainer; a milestone missed because the
     driver was stopped after its chunk is caught up on the next call; a failure is reported, not fatal.
@@ -77,6 +88,8 @@ def evaluate_milestones(model: str, run: Path, synth: Path | dict[str, Path], th
         step = int(ckpt.stem[len("model_step"):])
         for name, folder in sets.items():
             out = run / f"synthval_{name + '_' if name else ''}step{step:06d}.json"
+            if keep is not None:
+                keep_summary(out, keep / run.name / out.name)
             if out.exists():
                 continue
             cmd = [sys.executable, "-m", "ivf.cli", "eval", "--data", str(folder), "--models", model,
@@ -85,6 +98,8 @@ def evaluate_milestones(model: str, run: Path, synth: Path | dict[str, Path], th
             if subprocess.run(cmd).returncode != 0:
                 print(f"[{Path(sys.argv[0]).stem}] warning: held-out evaluation of {run.name} at step {step} "
                       f"failed", flush=True)
+            elif keep is not None:
+                keep_summary(out, keep / run.name / out.name)
 
 
 def has_state(run: Path) -> bool:
@@ -101,14 +116,14 @@ def checkpoint_step(path: Path) -> int:
 def train_round_robin(runs: dict[str, Path], steps: int, chunk: int, base: list[str],
                       synth: Path | dict[str, Path] | None = None, threads: int = 2, *,
                       run_args: dict[str, list[str]] | None = None, recipe_of=recipe,
-                      continue_from: dict[str, Path] | None = None) -> int:
+                      continue_from: dict[str, Path] | None = None, keep: Path | None = None) -> int:
     """Advance the runs (key -> run dir) in chunks, always the one furthest behind, until all reach `steps`.
 
     A key is the model name unless `run_args` gives that run's own options (its --model and any recipe
     variant); `recipe_of(steps)` gives the shared options. With `synth`, each run's kept milestones are
     evaluated on those held-out scenes after every chunk. A run whose directory holds no training state but
     that has a model checkpoint in `continue_from` (e.g. its committed fp16 milestone) goes on from that
-    checkpoint's step (`ivf train --continue`) instead of starting again.
+    checkpoint's step (`ivf train --continue`) instead of starting again. `keep`: see evaluate_milestones.
     """
     run_args, continue_from = run_args or {}, continue_from or {}
     while True:
@@ -126,7 +141,7 @@ def train_round_robin(runs: dict[str, Path], steps: int, chunk: int, base: list[
         if subprocess.run(cmd).returncode != 0:
             return 1
         if synth is not None:
-            evaluate_milestones(own[own.index("--model") + 1], runs[m], synth, threads)
+            evaluate_milestones(own[own.index("--model") + 1], runs[m], synth, threads, keep)
 
 
 def main() -> int:

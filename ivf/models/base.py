@@ -17,6 +17,21 @@ from ivf.prediction import IterationRecord, Prediction
 PRECISIONS = ("fp32", "bf16", "fp16")
 
 
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU does bf16 arithmetic in hardware (AVX512-BF16 or AMX). Without it, bf16 autocast on the
+    CPU is emulated and far slower than fp32 (an igev small training step: 23 s against 1.4 s in fp32 on an
+    AVX2-only AMD EPYC, 1 thread)."""
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # torch without these probes: read the CPU flags
+        try:
+            with open("/proc/cpuinfo") as f:
+                flags = next((line for line in f if line.startswith("flags")), "").split()
+        except OSError:
+            return False
+        return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
 class Recorder:
     """Collects IterationRecords (unpadded, CPU, float32) and streams each one to a callback."""
 

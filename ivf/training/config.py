@@ -33,8 +33,8 @@ OPERATIONAL_FIELDS = frozenset({
 class TrainConfig:
     """One training run. Crop is (height, width) in pixels; lr is AdamW's peak (OneCycle max_lr).
 
-    precision "auto" resolves to bf16 autocast on the CPU and fp16 autocast + GradScaler on CUDA
-    (see `resolved_precision`).
+    precision "auto" resolves to fp16 autocast + GradScaler on CUDA, bf16 autocast on a CPU with bf16
+    hardware and fp32 on other CPUs (see `resolved_precision`).
 
     settings: `--set NAME=VALUE` network-config overrides (ivf.models.settings), e.g. ("fusion=4",).
     batchnorm: what BatchNorm2d layers do in training. "frozen": IGEV's freeze_bn (running statistics fixed,
@@ -118,10 +118,15 @@ class TrainConfig:
 
     @property
     def resolved_precision(self) -> str:
-        """fp32, bf16 or fp16: "auto" becomes bf16 on the CPU and fp16 on CUDA."""
+        """fp32, bf16 or fp16: "auto" becomes fp16 on CUDA, bf16 on a CPU with bf16 hardware (AVX512-BF16 or
+        AMX), fp32 on any other CPU (where bf16 is emulated and many times slower)."""
         if self.precision != "auto":
             return self.precision
-        return "fp16" if self.device.startswith("cuda") else "bf16"
+        if self.device.startswith("cuda"):
+            return "fp16"
+        from ivf.models.base import cpu_has_native_bf16
+
+        return "bf16" if cpu_has_native_bf16() else "fp32"
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-container form stored in the training state (loadable with weights_only=True)."""

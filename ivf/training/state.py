@@ -139,8 +139,7 @@ def state_from_checkpoint(path: str | Path, config: Any) -> dict[str, Any]:
         "settings": tuple(meta.get("settings") or ()), "steps": int(meta.get("schedule_steps") or config.steps),
         "batch": int(meta.get("batch", config.batch)), "crop": tuple(meta.get("crop", config.crop)),
         "iters": meta.get("iters", config.iters), "lr": float(meta.get("lr", config.lr)),
-        "precision": config.precision if meta.get("precision") == config.resolved_precision else meta.get(
-            "precision", config.precision), "batchnorm": meta.get("batchnorm", "frozen"),
+        "precision": config.precision, "batchnorm": meta.get("batchnorm", "frozen"),
         "degrade_right": bool(meta.get("degrade_right", True))})
     step = int(meta["steps"])
     weights = {k: v.float() if v.is_floating_point() else v for k, v in ckpt.state_dict.items()}
@@ -151,7 +150,8 @@ def state_from_checkpoint(path: str | Path, config: Any) -> dict[str, Any]:
             "samples_seen": int(meta["samples_seen"]), "wall_s": float(meta.get("wall_s", 0.0)),
             "last_loss": meta.get("final_loss"), "config": old.to_dict(), "model": weights, "optimizer": None,
             "scheduler": None, "scaler": None, "rng": [], "world_size": int(meta.get("world_size", 1)),
-            "dataset_len": None, "history": list(meta.get("history") or []) + [{"step": step, "changes": [note]}],
+            "dataset_len": None, "precision_resolved": meta.get("precision"),
+            "history": list(meta.get("history") or []) + [{"step": step, "changes": [note]}],
             "frozen_bn": None}
 
 

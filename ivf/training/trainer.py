@@ -359,6 +359,10 @@ class Trainer:
     def _load_prior(self, prior: dict[str, Any]) -> None:
         old = TrainConfig.from_dict(prior["config"])
         locked, changed = self.config.differences(old)
+        was = prior.get("precision_resolved")  # "auto" may resolve differently on another machine
+        if was and was != self.precision and not any(c.startswith("precision:") for c in changed):
+            changed.append(f"precision: {was} -> {self.precision} (what --precision {self.config.precision} "
+                           "resolves to on this machine)")
         if locked:
             raise UserError(f"cannot resume {self.out} with a different {', '.join(locked)}: "
                             "start a new run (--out) and warm-start it with --init")
@@ -464,6 +468,7 @@ class Trainer:
                 "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(),
                 "rng": rng_all, "world_size": self.ctx.world_size, "dataset_len": len(self.components.dataset),
                 "history": self.history, "frozen_bn": self.frozen_bn, "rewarm": self.rewarm,
+                "precision_resolved": self.precision,
             })
             self.components.save_model(self.out / MODEL_NAME, self.model, self._meta())
             if self.step in self.config.keep_at:
