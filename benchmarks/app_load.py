@@ -117,10 +117,6 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.trace_malloc and args.server != "thread":
         ap.error("--trace-malloc traces this process: use it with --server thread")
-    if args.trace_malloc:
-        import tracemalloc
-
-        tracemalloc.start(8)
     models = args.models.split(",")
     with tempfile.TemporaryDirectory() as tmp:
         if args.server == "process":
@@ -135,10 +131,16 @@ def main(argv=None) -> int:
         try:
             base = one_run(handle.url, models, 1.0, args.iters)
             rss0 = rss_mb(pid)
+            snap = None
+            if args.trace_malloc:  # from here on: tracing the imports and start-up takes many minutes
+                import tracemalloc
+
+                tracemalloc.start(8)
+                snap = _grown(None)
             print(f"after the first run: RSS {rss0:.0f} MB (EPE {base['epe']})")
             print("| round | runs | wall s | slowest first update s | all done, EPE finite | RSS MB | RSS / first |")
             print("|---|---|---|---|---|---|---|")
-            ok, snap = True, None
+            ok = True
             for r in range(args.rounds):
                 # all distinct across rounds, inside the page's k range (1, 8]
                 factors = [1.125 + 0.125 * ((r * args.clients + i) % 56) for i in range(args.clients)]

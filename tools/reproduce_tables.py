@@ -83,9 +83,18 @@ def results_dir(results: Path, root: Path, run: Path, steps: int) -> Path:
     return results / f"reproduce_{steps}" / run.relative_to(root / "reproduce")
 
 
+RUN_FIELDS = ("steps", "samples_seen", "precision", "hardware", "wall_s", "history", "settings", "commit")
+
+
 def score(run: Path, out_dir: Path, sets: dict[str, Path], steps: int, threads: int) -> None:
+    """Score a finished run on each set into OUT_DIR/score_<set>.json, with OUT_DIR/run.json: how it trained."""
+    from ivf.models.checkpoint import read_checkpoint
+
     ckpt = run / f"model_step{steps:06d}.pt"
     out_dir.mkdir(parents=True, exist_ok=True)
+    if ckpt.exists() and not (out_dir / "run.json").exists():
+        meta = read_checkpoint(ckpt).meta
+        (out_dir / "run.json").write_text(json.dumps({k: meta.get(k) for k in RUN_FIELDS}, indent=1) + "\n")
     for name, folder in sets.items():
         out = out_dir / f"score_{name}.json"
         if out.exists() or not ckpt.exists() or not folder.exists():
