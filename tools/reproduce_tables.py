@@ -4,10 +4,11 @@
     .venv/bin/python tools/reproduce_tables.py --root RUNS --report
 
 Every variant is IVF small trained by one short recipe (tools/train_recipe2.py's: BatchNorm frozen, own
-correlation extractor, batch 4, 192x256, 8 iterations, bf16) from the same seed on the same corpus in the
-same order, differing only in the `--set` of its row; runs live in RUNS/reproduce/<table>/<row> and are
-trained one after the other, each to its end (resumable: rerun the command). Each finished run is scored at
-k = 4, right view grey, its own iterations, on the 48 held-out synthetic scenes (RUNS/synthval_235x304), on
+correlation extractor, batch 4, 192x256, 8 iterations, `--precision auto`: bf16 or fp32 by the CPU, kept in
+each run's run.json) from the same seed on the same corpus in the same order, differing only in the `--set`
+of its row; runs live in RUNS/reproduce/<table>/<row> and are trained one after the other, each to its end
+(resumable: rerun the command). Each finished run is scored at k = 4, right view grey, 8 iterations (as
+trained), on the 48 held-out synthetic scenes (RUNS/synthval_235x304), on
 the 48 held-out realistic ones (`--style real`, RUNS/synthreal_235x304) and on ../shared/data/stereo — the
 real scenes are measured for the report only, never to choose anything. The scores go to
 docs/results/reproduce_<steps>/ in the repo (commit them): the run state lives outside the repo and may be
@@ -52,7 +53,9 @@ TABLES: dict[str, tuple[str, dict[str, tuple[str, list[str]]]]] = {
         "f5": ("5: both directions, two phases *", ["fusion=5"]),
     }),
 }
-EVAL = ["--factors", "4", "--color", "gray"]
+# 8 iterations, the runs' training iterations, as for every small model in the README (a checkpoint straight
+# from the trainer would otherwise run its config's valid_iters, 16)
+EVAL = ["--factors", "4", "--color", "gray", "--iters", "8"]
 
 
 def run_args(table: str, row: str) -> list[str]:

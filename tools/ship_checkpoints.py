@@ -111,6 +111,10 @@ def milestone_lines(name: str, step: int, scores: dict[str, list[dict]]) -> list
     return lines + [""]
 
 
+def precision_text(precision: str | None) -> str:
+    return "fp32 (no autocast)" if precision == "fp32" else f"{precision} autocast"
+
+
 def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: int,
          synth: list[dict] | None = None, root: Path = Path(RUNS), scores: dict | None = None) -> str:
     loss = sum(float(r["loss"]) for r in rows) / max(len(rows), 1)
@@ -134,7 +138,7 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
         f"| recipe changes on resume | {history_text(meta.get('history') or [])} |",
         f"| batch, crop, iterations | {meta.get('batch')}, {meta.get('crop')}, {meta.get('iters')} |",
         f"| optimiser | AdamW lr {meta.get('lr')} (OneCycle, linear), weight decay 1e-5, grad clip 1.0 |",
-        f"| precision | {meta.get('precision')} autocast |",
+        f"| precision | {precision_text(meta.get('precision'))} |",
         f"| wall time | {float(meta.get('wall_s', 0)) / 3600:.2f} h |",
         f"| hardware | {meta.get('hardware')} |",
         f"| final training loss (mean of the last {len(rows)} log rows) | {loss:.3f} (training EPE {epe:.2f} px) |",

@@ -144,7 +144,8 @@ def state_from_checkpoint(path: str | Path, config: Any) -> dict[str, Any]:
     step = int(meta["steps"])
     weights = {k: v.float() if v.is_floating_point() else v for k, v in ckpt.state_dict.items()}
     half = any(v.dtype == torch.float16 for v in ckpt.state_dict.values())
-    note = (f"continued from the model checkpoint {Path(path).name} (its data: {meta.get('data')}): AdamW moments "
+    note = (f"continued from the model checkpoint {Path(path).name} (its data: {meta.get('data')}; trained so far "
+            f"on {meta.get('hardware', 'unrecorded hardware')}): AdamW moments "
             "and random states start afresh" + (", weights from fp16" if half else ""))
     return {"format": STATE_FORMAT, "version": STATE_VERSION, "step": step,
             "samples_seen": int(meta["samples_seen"]), "wall_s": float(meta.get("wall_s", 0.0)),
