@@ -1,7 +1,7 @@
 """Seconds per training step (forward + backward + AdamW) of the small models, with the full-size IGEV
 step timed in the same run as the reference ratio (the host's speed drifts: compare within one run).
 
-    python benchmarks/train_step.py [--batch 4] [--crop 192 256] [--iters 8] [--precision bf16] [--rounds 3]
+    python benchmarks/train_step.py [--batch 4] [--crop 192 256] [--iters 8] [--precision auto|bf16|fp32] [--rounds 3]
         [--depthwise fp32|bf16|both]
         [--models ivf:small,ivf:small:corr.backbone=convnext_atto,igev:small,mc:small,igev:full]
 
@@ -61,7 +61,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--crop", type=int, nargs=2, default=(192, 256))
     ap.add_argument("--iters", type=int, default=8)
-    ap.add_argument("--precision", default="bf16", choices=["bf16", "fp32"])
+    ap.add_argument("--precision", default="auto", choices=["auto", "bf16", "fp32"],
+                    help="auto (default): bf16 where the CPU does it in hardware, else fp32, as ivf train")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--depthwise", default="fp32", choices=["fp32", "bf16", "both"],
@@ -73,6 +74,10 @@ def main() -> None:
     ap.add_argument("--models", default="ivf:small,ivf:small:corr.backbone=convnext_atto,igev:small,mc:small,"
                                         "igev:full")
     args = ap.parse_args()
+    if args.precision == "auto":
+        from ivf.models.base import cpu_has_native_bf16
+
+        args.precision = "bf16" if cpu_has_native_bf16() else "fp32"
     torch.set_num_threads(args.threads)
     specs = [(s.split(":") + [""])[:3] for s in args.models.split(",")]
     steps = {}
