@@ -75,9 +75,9 @@ def main() -> None:
                                         "igev:full")
     args = ap.parse_args()
     if args.precision == "auto":
-        from ivf.models.base import cpu_has_native_bf16
+        from ivf.models.base import cpu_precision
 
-        args.precision = "bf16" if cpu_has_native_bf16() else "fp32"
+        args.precision = cpu_precision()
     torch.set_num_threads(args.threads)
     specs = [(s.split(":") + [""])[:3] for s in args.models.split(",")]
     steps = {}

@@ -19,11 +19,9 @@ import re
 import sys
 from pathlib import Path
 
+from train_small_models import RESULTS  # same folder (tools/)
+
 STEP = re.compile(r"synthval_(?P<set>[a-z]+)_step(?P<step>\d{6})\.json$")
-
-
-REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "docs" / "results"
 
 
 def curves(*folders: Path) -> dict[tuple[str, str], dict[str, dict[int, float]]]:

@@ -27,13 +27,12 @@ from pathlib import Path
 
 from recipe_ablation import REAL_SYNTH
 from train_recipe2 import RECIPE
-from train_small_models import CORPUS, SYNTH, current_step, train_round_robin
+from train_small_models import CORPUS, RESULTS, SYNTH, current_step, train_round_robin
 
 from ivf.models.configs import make_config
 from ivf.models.settings import apply_settings
 
-REPO = Path(__file__).resolve().parents[1]
-REAL = REPO.parent / "shared" / "data" / "stereo"
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "stereo"
 BASE = ["--model", "ivf", "--set", "corr.backbone=convnext_atto"]
 # table -> (what it varies, {row: (paper's label, its --set values)}); the shipped default is marked *
 TABLES: dict[str, tuple[str, dict[str, tuple[str, list[str]]]]] = {
@@ -138,7 +137,7 @@ def main() -> int:
     ap.add_argument("--root", required=True, type=Path, help="RUNS: corpus, held-out set, reproduce/<table>/<row>")
     ap.add_argument("--tables", default="table4,table5,table6")
     ap.add_argument("--steps", type=int, default=1000)
-    ap.add_argument("--results", type=Path, default=REPO / "docs" / "results",
+    ap.add_argument("--results", type=Path, default=RESULTS,
                     help="where the finished runs' scores go (default docs/results in the repo)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--real", type=Path, default=REAL, help="the shared real scenes (report only)")

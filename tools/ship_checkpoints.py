@@ -23,11 +23,10 @@ import sys
 from pathlib import Path
 
 import torch
-from train_small_models import SYNTH, SYNTH_EVAL  # same folder (tools/)
+from train_small_models import RESULTS, SYNTH, SYNTH_EVAL  # same folder (tools/)
 
 ROOT = Path(__file__).resolve().parents[1]
 DEST = ROOT / "assets" / "checkpoints"
-KEPT_SCORES = ROOT / "docs" / "results" / "recipe2"  # the milestones' held-out scores tools/train_recipe2.py keeps
 EVAL_CMD = ("ivf eval --data ../shared/data/stereo --models ivf,igev,mc,mc+a,sgbm --factors 1,2,4,6,8 --color gray "
             "--iters 8 "
             "--json out/eval_small.json")
@@ -87,7 +86,7 @@ def milestone_scores(run: Path, step: int | None) -> dict[str, list[dict]]:
         return {}
     out = {}
     for name in ("plain", "real"):
-        for folder in (run, KEPT_SCORES / run.name):  # the run's own, else the copy committed in the repo
+        for folder in (run, RESULTS / "recipe2" / run.name):  # the run's own, else the copy committed in the repo
             path = folder / f"synthval_{name}_step{step:06d}.json"
             if path.exists():
                 out[name] = json.loads(path.read_text())["summary"]

@@ -30,7 +30,9 @@ import sys
 from pathlib import Path
 
 from recipe_ablation import REAL_CORPUS, REAL_SYNTH
-from train_small_models import CORPUS, SYNTH, evaluate_milestones, train_round_robin
+from train_small_models import CORPUS, RESULTS, SYNTH, evaluate_milestones, train_round_robin
+
+from ivf.models import checkpoint_stem
 
 MILESTONE = 2000  # 15 points of the learning curve over 30,000 steps
 # the ablation's choice (README "Recipe ablations"): options every run shares, and each run's own
@@ -44,10 +46,13 @@ RUNS = {
 }
 
 MILESTONES = Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / "milestones"
-RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "recipe2"  # the milestones' scores, committed
-# each run's committed milestone (tools/ship_checkpoints.py's names) under MILESTONES
-MILESTONE_FILES = {"ivf": "ivf_small.pt", "igev": "igev_small.pt", "mc": "mc_small.pt", "mc+a": "mca_small.pt",
-                   "igev_sym": "igev_sym/igev_small.pt"}
+
+
+def milestone_file(run: str) -> str:
+    """A run's committed milestone under MILESTONES, as tools/ship_checkpoints.py names it: <stem>_small.pt, in
+    a folder of the run's name when the run is a variant of its model (igev_sym/igev_small.pt)."""
+    model = RUNS[run][1]
+    return ("" if run == model else f"{run}/") + f"{checkpoint_stem(model)}_small.pt"
 
 
 def recipe(steps: int) -> list[str]:
@@ -80,12 +85,13 @@ def main() -> int:
             return 1
     base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads), "--data", f"corpus:{corpus}"]
     runs = {n: args.root / "recipe2" / f"{n}_small" for n in names}
-    kept = {n: Path(args.continue_from) / MILESTONE_FILES[n] for n in names} if args.continue_from else {}
+    kept = {n: Path(args.continue_from) / milestone_file(n) for n in names} if args.continue_from else {}
     status = train_round_robin(runs, args.steps, args.chunk, base, sets, args.threads,
                                run_args={n: RUNS[n] for n in names}, recipe_of=recipe,
-                               continue_from={n: p for n, p in kept.items() if p.is_file()}, keep=RESULTS)
+                               continue_from={n: p for n, p in kept.items() if p.is_file()},
+                               keep=RESULTS / "recipe2")
     for n in names:  # catch up on milestones a stopped driver missed
-        evaluate_milestones(RUNS[n][1], runs[n], sets, args.threads, RESULTS)
+        evaluate_milestones(RUNS[n][1], runs[n], sets, args.threads, RESULTS / "recipe2")
     return status
 
 

@@ -34,6 +34,11 @@ import sys
 import time
 from pathlib import Path
 
+from ivf.training.state import has_training_state
+
+# the measured scores committed in the repo (the run state lives outside it and may be lost with its machine)
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+
 CORPUS = ["--count", "20000", "--height", "235", "--width", "304", "--first-seed", "0"]
 STEPS = 10000
 # held-out synthetic scenes (seeds the corpus never uses) on which every 10,000-step milestone is evaluated
@@ -102,10 +107,6 @@ def evaluate_milestones(model: str, run: Path, synth: Path | dict[str, Path], th
                 keep_summary(out, keep / run.name / out.name)
 
 
-def has_state(run: Path) -> bool:
-    return (run / "state.pt").exists() or (run / "state_prev.pt").exists()
-
-
 def checkpoint_step(path: Path) -> int:
     """The step a model checkpoint written by ivf train was saved at (its meta)."""
     from ivf.models.checkpoint import read_checkpoint
@@ -127,7 +128,7 @@ def train_round_robin(runs: dict[str, Path], steps: int, chunk: int, base: list[
     """
     run_args, continue_from = run_args or {}, continue_from or {}
     while True:
-        fresh = {m: continue_from[m] for m in runs if m in continue_from and not has_state(runs[m])}
+        fresh = {m: continue_from[m] for m in runs if m in continue_from and not has_training_state(runs[m])}
         done = {m: checkpoint_step(fresh[m]) if m in fresh else current_step(run) for m, run in runs.items()}
         behind = [m for m in runs if done[m] < steps]
         if not behind:

@@ -32,6 +32,11 @@ def cpu_has_native_bf16() -> bool:
         return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
+def cpu_precision() -> str:
+    """What `--precision auto` means on this CPU: bf16 with bf16 hardware, else fp32."""
+    return "bf16" if cpu_has_native_bf16() else "fp32"
+
+
 class Recorder:
     """Collects IterationRecords (unpadded, CPU, float32) and streams each one to a callback."""
 

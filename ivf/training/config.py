@@ -124,9 +124,9 @@ class TrainConfig:
             return self.precision
         if self.device.startswith("cuda"):
             return "fp16"
-        from ivf.models.base import cpu_has_native_bf16
+        from ivf.models.base import cpu_precision
 
-        return "bf16" if cpu_has_native_bf16() else "fp32"
+        return cpu_precision()
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-container form stored in the training state (loadable with weights_only=True)."""

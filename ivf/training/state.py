@@ -81,6 +81,12 @@ def save_training_state(out_dir: str | Path, state: dict[str, Any]) -> Path:
     return path
 
 
+def has_training_state(out_dir: str | Path) -> bool:
+    """Whether `out_dir` holds a training state (state.pt, or the state_prev.pt left by an interrupted write)."""
+    out_dir = Path(out_dir)
+    return (out_dir / STATE_NAME).exists() or (out_dir / PREV_STATE_NAME).exists()
+
+
 def read_state_file(path: str | Path) -> dict[str, Any]:
     """Load one state file (weights_only=True) and check its format; raises UserError when unreadable."""
     try:

@@ -49,10 +49,9 @@ from ivf.training.distributed import (
 )
 from ivf.training.state import (
     LOG_NAME,
-    PREV_STATE_NAME,
-    STATE_NAME,
     CsvLog,
     capture_rng,
+    has_training_state,
     load_training_state,
     restore_rng,
     save_training_state,
@@ -339,8 +338,7 @@ class Trainer:
 
     def _read_prior_file(self) -> dict[str, Any] | None:
         cfg = self.config
-        has_state = (self.out / STATE_NAME).exists() or (self.out / PREV_STATE_NAME).exists()
-        if has_state and not cfg.resume:
+        if has_training_state(self.out) and not cfg.resume:
             raise UserError(f"{self.out} already holds a training state: pass --resume to continue it, "
                             "or choose another --out")
         prior = load_training_state(self.out) if cfg.resume else None
