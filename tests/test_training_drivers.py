@@ -8,15 +8,14 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 import train_small_models as tsm  # noqa: E402
 
+from ivf.training.state import save_training_state  # noqa: E402
+
 
 def fake_trainer(calls: list[list[str]]):
-    """subprocess.run stand-in: records the command and writes the log row of the step it stops at."""
+    """subprocess.run stand-in: records the command and writes a training state at the step it stops at."""
     def run(cmd, *args, **kwargs):
         calls.append(cmd)
-        out = Path(cmd[cmd.index("--out") + 1])
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "state.pt").write_bytes(b"")
-        (out / "train_log.csv").write_text(f"step,loss\n{cmd[cmd.index('--stop-at') + 1]},1\n")
+        save_training_state(Path(cmd[cmd.index("--out") + 1]), {"step": int(cmd[cmd.index("--stop-at") + 1])})
         return subprocess.CompletedProcess(cmd, 0)
     return run
 
@@ -34,3 +33,16 @@ def test_a_run_without_state_continues_from_its_checkpoint_and_the_others_catch_
     # igev starts from scratch (0 -> 2000), ivf goes on from its milestone (2000 -> 4000, with --continue once)
     assert targets == [("igev", "2000", False), ("ivf", "4000", True), ("igev", "4000", False)]
     assert calls[1][calls[1].index("--continue") + 1] == str(milestone)
+
+
+def test_a_run_stopped_between_log_rows_goes_on_to_its_next_milestone(tmp_path, monkeypatch):
+    # a state a few steps past 2,000 whose CSV log has no row yet (rows come every --log-every steps)
+    run = tmp_path / "mc_small"
+    save_training_state(run, {"step": 2007})
+    (run / "train_log.csv").write_text("step,loss,epe,lr,seconds,wall_time\n")
+    assert tsm.current_step(run) == 2007
+    assert tsm.current_step(tmp_path / "missing") == 0
+    calls: list[list[str]] = []
+    monkeypatch.setattr(tsm.subprocess, "run", fake_trainer(calls))
+    assert tsm.train_round_robin({"mc": run}, 4000, 2000, ["ivf", "train"], recipe_of=lambda steps: []) == 0
+    assert [c[c.index("--stop-at") + 1] for c in calls] == ["4000"]

@@ -26,7 +26,6 @@ weights replace the shipped 10,000-step ivf_small (README, "Networks on the shar
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import shutil
 import subprocess
@@ -55,11 +54,16 @@ def recipe(steps: int = STEPS) -> list[str]:
 
 
 def current_step(run: Path) -> int:
-    log = run / "train_log.csv"
-    if not log.exists():
-        return 0
-    rows = list(csv.DictReader(log.open()))
-    return int(rows[-1]["step"]) if rows else 0
+    """The step a run's training state is at (0 without one).
+
+    Read from the state itself, not the CSV log: the log gets a row only every --log-every steps, so a run
+    stopped a few steps past a milestone would read as the step of its last row (or 0) and be sent back to
+    a target it has already passed.
+    """
+    from ivf.training.state import load_training_state
+
+    state = load_training_state(run) if run.exists() else None
+    return int(state["step"]) if state else 0
 
 
 def parse_extend(text: str) -> dict[str, int]:
