@@ -9,6 +9,7 @@ from ivf.errors import UserError
 from ivf.losses import model_loss
 from ivf.models import load
 from ivf.models.checkpoint import read_checkpoint, save_checkpoint, warm_start
+from ivf.models.configs import make_config
 
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
 TINY = dict(hidden=(16,), context_widths=(8, 8, 16), head_hidden=16, motion_ch=16, motion_mid=8, mask_hidden=16)
@@ -301,3 +302,12 @@ def test_separate_correlation_extractor_gets_gradients_and_shares_nothing_with_t
     shared = tiny("ivf")
     assert shared.corr_shared and sum(p.numel() for p in shared.fnet.parameters()) < 0.2 * sum(
         p.numel() for p in fnet.values())
+
+
+@pytest.mark.parametrize("name", ["ivf", "igev", "mc", "mc+a"])
+def test_small_configs_run_at_their_training_iterations(name):
+    # a checkpoint straight from `ivf train --size small` evaluates at 8, as the shipped ones do; full size
+    # keeps the papers' 22 to train / 32 to evaluate
+    small, full = make_config(name, "small"), make_config(name, "full")
+    assert small.valid_iters == small.train_iters == 8
+    assert (full.train_iters, full.valid_iters) == (22, 32)

@@ -158,8 +158,10 @@ def with_peaks(cascade: tuple[CascadeStage, ...], k: int) -> tuple[CascadeStage,
     return tuple(CascadeStage(s.iters, k if s.peaks == first else s.peaks, s.radius) for s in cascade)
 
 
+# small models run at the iterations they were trained with (8), so a checkpoint straight from `ivf train`
+# evaluates as the shipped ones do (tools/ship_checkpoints.py writes the same into their configs)
 SMALL = dict(size="small", downsample=3, hidden=(48,), context_widths=(32, 48, 64), head_hidden=48,
-             motion_ch=48, motion_mid=24, mask_hidden=48, train_iters=8, valid_iters=16)
+             motion_ch=48, motion_mid=24, mask_hidden=48, train_iters=8, valid_iters=8)
 # the U-Net runs on the half-resolution view: its IGEV stride-4 layout then lands on the 1/8 grid (1/8..1/64),
 # while the full-resolution stems keep the fine detail — a third of the CPU cost of a full-resolution pass
 SMALL_CONCAT = ConcatConfig(backbone="mobilenetv2_050", stem_ch=(16, 24, 32), groups=8, hourglass_ch=8,
