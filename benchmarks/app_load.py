@@ -7,9 +7,9 @@ usage: .venv/bin/python benchmarks/app_load.py [--clients 8] [--rounds 3] [--mod
 
 The app (real models, shipped weights, no live Rerun viewer, no viser) runs as `ivf app` in a process of
 its own (`--server process`, the default: the RSS printed is the server's alone, as a user runs it) or in
-this one (`--server thread`: the gradio_client clients' memory is then counted too; `--trace-malloc` needs
-it). Prints per round: wall time, slowest first update (what a queued user waits before seeing anything),
-RSS after the round, and the ratio to the RSS after the first run.
+this one (`--server thread`: the gradio_client clients' memory is then counted too). Prints per round: wall
+time, slowest first update (what a queued user waits before seeing anything), RSS after the round, and the
+ratio to the RSS after the first run.
 """
 from __future__ import annotations
 
@@ -89,18 +89,6 @@ def one_run(url: str, models: list[str], factor: float, iters: int) -> dict:
             "epe": {r[0]: r[3] for r in rows}, "queued": any("waiting" in s for s in statuses)}
 
 
-def _grown(before):
-    """Print the 8 allocation sites (Python) that grew most since `before`; returns the new snapshot."""
-    import tracemalloc
-
-    snap = tracemalloc.take_snapshot()
-    if before is not None:
-        for stat in snap.compare_to(before, "traceback")[:8]:
-            where = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in stat.traceback[:4])
-            print(f"    +{stat.size_diff / 2**20:.1f} MB in {stat.count_diff:+d} blocks at {where}")
-    return snap
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--clients", type=int, default=8)
@@ -111,12 +99,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cache-mb", type=int, default=1024)
     ap.add_argument("--server", choices=("process", "thread"), default="process",
                     help="the app in its own process (default) or in this one")
-    ap.add_argument("--trace-malloc", action="store_true",
-                    help="also print the Python allocation sites that grew most in each round (tracemalloc; "
-                         "with --server thread)")
     args = ap.parse_args(argv)
-    if args.trace_malloc and args.server != "thread":
-        ap.error("--trace-malloc traces this process: use it with --server thread")
     models = args.models.split(",")
     with tempfile.TemporaryDirectory() as tmp:
         if args.server == "process":
@@ -131,12 +114,6 @@ def main(argv=None) -> int:
         try:
             base = one_run(handle.url, models, 1.0, args.iters)
             rss0 = rss_mb(pid)
-            snap = None
-            if args.trace_malloc:  # from here on: tracing the imports and start-up takes many minutes
-                import tracemalloc
-
-                tracemalloc.start(8)
-                snap = _grown(None)
             print(f"after the first run: RSS {rss0:.0f} MB (EPE {base['epe']})")
             print("| round | runs | wall s | slowest first update s | all done, EPE finite | RSS MB | RSS / first |")
             print("|---|---|---|---|---|---|---|")
@@ -159,8 +136,6 @@ def main(argv=None) -> int:
                 held = getattr(getattr(getattr(handle, "demo", None), "state_holder", None), "session_data", None)
                 if held is not None:  # Gradio keeps a SessionState (page config + last outputs) per session
                     print(f"  Gradio sessions held: {len(held)}")
-                if args.trace_malloc:
-                    snap = _grown(snap)
             again = one_run(handle.url, models, 1.0, args.iters)
             same = again["epe"] == base["epe"]
             print(f"the first settings again: EPE {'identical' if same else 'DIFFERENT'} ({again['epe']})")
