@@ -9,7 +9,7 @@ The app (real models, shipped weights, no live Rerun viewer, no viser) runs as `
 its own (`--server process`, the default: the RSS printed is the server's alone, as a user runs it) or in
 this one (`--server thread`: the gradio_client clients' memory is then counted too). Prints per round: wall
 time, slowest first update (what a queued user waits before seeing anything), RSS after the round, and the
-ratio to the RSS after the first run.
+ratio to the RSS after the first run; at the end, the RSS once the load is over (one more run alone).
 """
 from __future__ import annotations
 
@@ -139,6 +139,8 @@ def main(argv=None) -> int:
             again = one_run(handle.url, models, 1.0, args.iters)
             same = again["epe"] == base["epe"]
             print(f"the first settings again: EPE {'identical' if same else 'DIFFERENT'} ({again['epe']})")
+            rss = rss_mb(pid)  # the load is over: what the server keeps, not what concurrent requests hold
+            print(f"after the load (that one run alone): RSS {rss:.0f} MB, {rss / rss0:.2f}x the first run")
             if args.server == "thread":
                 cache = handle.session.cache
                 print(f"session cache: {len(cache)} results, {cache.nbytes / 2**20:.0f} MB")
