@@ -33,7 +33,7 @@ import sys
 import time
 from pathlib import Path
 
-from ivf.training.state import has_training_state
+from ivf.training.state import has_training_state, load_training_state
 
 # the measured scores committed in the repo (the run state lives outside it and may be lost with its machine)
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
@@ -60,8 +60,6 @@ def current_step(run: Path) -> int:
     stopped a few steps past a milestone would read as the step of its last row (or 0) and be sent back to
     a target it has already passed.
     """
-    from ivf.training.state import load_training_state
-
     state = load_training_state(run) if run.exists() else None
     return int(state["step"]) if state else 0
 
