@@ -2,6 +2,7 @@
 only rank 0 writes. Run as a script, this file is the torchrun worker."""
 from __future__ import annotations
 
+import gc
 import os
 import shutil
 import subprocess
@@ -28,7 +29,10 @@ def worker(out: Path, steps: int, resume: bool) -> None:
 
     comps = toy_components()
     comps.save_model = save_and_sign
+    gc.disable()  # only train() may collect: the DDP wrapper must be gone when it returns, not at a later collection
     result = train(toy_config(out / "run", steps=steps, resume=resume, ckpt_every=2), comps)
+    live = [o for o in gc.get_objects() if isinstance(o, torch.nn.parallel.DistributedDataParallel)]
+    assert not live, "the DDP wrapper (and the process group its reducer holds) outlived train()"
     rank = os.environ["RANK"]
     torch.save({"step": result.step, "params": comps.model.state_dict()}, out / f"rank{rank}_{result.step}.pt")
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import datetime
 import functools
+import gc
 import math
 import multiprocessing
 import os
@@ -582,10 +583,24 @@ def train(config: TrainConfig, components: Components | None = None, *, stop_at:
     this step as a signal would; on_step(trainer, {"step", "loss", "epe", "lr"}) is called after every step.
     """
     ctx = init_distributed(config.device)
+    trainer: Trainer | None = None
     try:
-        result = Trainer(config, ctx, components).run(stop_at=stop_at, on_step=on_step)
+        trainer = Trainer(config, ctx, components)
+        result = trainer.run(stop_at=stop_at, on_step=on_step)
     except BaseException:
+        _release(trainer)
         shutdown_distributed(ctx, wait=False)  # no barrier: a rank that failed alone must not hang the others
         raise
+    _release(trainer)
     shutdown_distributed(ctx)
     return result
+
+
+def _release(trainer: Trainer | None) -> None:
+    """Free the DDP wrapper (its reducer holds the process group) before the group is destroyed. The trainer can sit
+    in a reference cycle (torch's lazy imports keep a frame of its __init__), so without this the reducer and gloo's
+    threads lived on until a later collection - at interpreter exit a rank could abort ("terminate called without
+    an active exception", seen once in CI)."""
+    if trainer is not None:
+        trainer.step_module = nn.Identity()
+    gc.collect()
