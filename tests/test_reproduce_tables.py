@@ -34,3 +34,25 @@ def test_the_report_reads_the_scores_kept_in_the_repo_not_the_run_folders(tmp_pa
     assert "| 1000/1000 | 3.46 / 21.0 | – |" in rows["| I_L' for f^cor, I_L for f^cat *"]
     assert "| 1000/1000 | 3.46 / 21.0 |" in rows["| 5: both directions, two phases *"]
     assert "| 0/1000 | – |" in rows["| 1: no fusion"]
+
+
+def test_the_seed_rows_train_the_default_network_from_their_own_seed():
+    folders = rt.run_folders(Path("RUNS"), ["table4", "seeds"])
+    assert folders["seeds/s0"] == folders["table4/ivf"] == Path("RUNS/reproduce/default")
+    assert folders["seeds/s1"] == Path("RUNS/reproduce/seeds/s1") != folders["seeds/s2"]
+    assert rt.run_args("seeds", "s2") == rt.run_args("table4", "ivf")[:2] + rt.run_args("seeds", "s2")[2:]
+    recipe = rt.recipe(1000, rt.seed_of("seeds/s2"))
+    assert recipe[recipe.index("--seed") + 1] == "2" and rt.seed_of("table5/k1") == 0
+
+
+def test_the_seed_table_reports_the_spread_of_its_scored_runs(tmp_path):
+    import json
+
+    root = tmp_path / "RUNS"
+    for row, epe in (("default", 7.08), ("seeds/s1", 7.31), ("seeds/s2", 6.95)):
+        kept = rt.results_dir(tmp_path / "results", root, root / "reproduce" / row, 1000)
+        kept.mkdir(parents=True)
+        (kept / "score_synth48.json").write_text(json.dumps({"summary": [{"epe": epe, "d1": 30.0}]}))
+    text = rt.report(root, tmp_path / "results", ["seeds"], 1000)
+    spread = next(line for line in text.splitlines() if line.startswith("| spread"))
+    assert "| 0.36 px over 3 seeds | – | – |" in spread

@@ -1,6 +1,6 @@
 """The paper's ablations at small size (issue 15): Table 4 (input modes), Table 5 (K peaks), Table 6 (fusion).
 
-    .venv/bin/python tools/reproduce_tables.py --root RUNS --tables table4,table5,table6 [--steps 1000]
+    .venv/bin/python tools/reproduce_tables.py --root RUNS --tables table4,table5,table6,seeds [--steps 1000]
     .venv/bin/python tools/reproduce_tables.py --root RUNS --report
 
 Every variant is IVF small trained by one short recipe (tools/train_recipe2.py's: BatchNorm frozen, own
@@ -15,7 +15,9 @@ docs/results/reproduce_<steps>/ in the repo (commit them): the run state lives o
 lost with its machine, a finished run's scores are not, and `--report` reads only them. A longer --steps
 is a new set of runs (each run's OneCycle schedule spans its --steps) with its own results folder. The
 paper's own numbers are not in our notes (../shared/DESIGN.md names the tables, not their values): the column
-says so. Rows that build the same network (each table's default row) share one run.
+says so. Rows that build the same network (each table's default row) share one run. The "seeds" table is not
+the paper's: the default network trained again from seeds 1 and 2, whose spread says how large a difference
+between two rows one short run can show.
 """
 from __future__ import annotations
 
@@ -51,6 +53,10 @@ TABLES: dict[str, tuple[str, dict[str, tuple[str, list[str]]]]] = {
         "f4": ("4: both directions at every iteration", ["fusion=4"]),
         "f5": ("5: both directions, two phases *", ["fusion=5"]),
     }),
+    # not a table of the paper: the default network again from other seeds (initialisation, data order and
+    # augmentation), so a difference between two rows above can be read against the run-to-run spread
+    "seeds": ("the default network from other seeds: run-to-run spread",
+              {f"s{s}": (f"seed {s}" + (" *" if s == 0 else ""), []) for s in (0, 1, 2)}),
 }
 # 8 iterations, the runs' training iterations, as for every small model in the README (a checkpoint straight
 # from the trainer would otherwise run its config's valid_iters, 16)
@@ -62,6 +68,12 @@ def run_args(table: str, row: str) -> list[str]:
     return BASE + [a for s in sets for a in ("--set", s)] + RECIPE
 
 
+def seed_of(key: str) -> int:
+    """The training seed of "table/row": 0, except the rows of the seed table ("seeds/s2" -> 2)."""
+    table, row = key.split("/")
+    return int(row[1:]) if table == "seeds" else 0
+
+
 def run_folders(root: Path, tables: list[str]) -> dict[str, Path]:
     """"table/row" -> its run folder. Rows that build the default network (each table's * row) share
     RUNS/reproduce/default, whichever tables are asked for: it is trained once, not three times."""
@@ -69,14 +81,14 @@ def run_folders(root: Path, tables: list[str]) -> dict[str, Path]:
     folders = {}
     for t in tables:
         for r, (_, sets) in TABLES[t][1].items():
-            same = apply_settings(default, sets) == default
+            same = apply_settings(default, sets) == default and seed_of(f"{t}/{r}") == 0
             folders[f"{t}/{r}"] = root / "reproduce" / ("default" if same else f"{t}/{r}")
     return folders
 
 
-def recipe(steps: int) -> list[str]:
+def recipe(steps: int, seed: int = 0) -> list[str]:
     return ["--size", "small", "--steps", str(steps), "--batch", "4", "--crop", "192", "256", "--iters", "8",
-            "--seed", "0", "--ckpt-every", "250", "--keep-at", str(steps), "--workers", "1", "--no-progress",
+            "--seed", str(seed), "--ckpt-every", "250", "--keep-at", str(steps), "--workers", "1", "--no-progress",
             "--log-every", "10"]
 
 
@@ -113,6 +125,15 @@ def _cell(path: Path) -> str:
     return f"{row['epe']:.2f} / {row['d1']:.1f}"
 
 
+SETS = ("synth48", "synthreal48", "real")
+
+
+def _spread(kept: list[Path]) -> str:
+    """max - min of the EPE over the scored runs of one set, e.g. "0.21 px over 3 seeds"."""
+    epes = [json.loads(p.read_text())["summary"][0]["epe"] for p in kept if p.exists()]
+    return f"{max(epes) - min(epes):.2f} px over {len(epes)} seeds" if len(epes) > 1 else "–"
+
+
 def report(root: Path, results: Path, tables: list[str], steps: int) -> str:
     out = []
     folders = run_folders(root, tables)
@@ -121,13 +142,15 @@ def report(root: Path, results: Path, tables: list[str], steps: int) -> str:
         out += [f"**{t}** ({what}; k = 4 grey; EPE px / D1 %; * = the default)", "",
                 "| row | steps | held-out synthetic (48) | held-out realistic synthetic (48) | shared real scenes "
                 "(23) | paper |", "|---|---|---|---|---|---|"]
+        kept = {r: results_dir(results, root, folders[f"{t}/{r}"], steps) for r in rows}
         for r, (label, _) in rows.items():
-            run = folders[f"{t}/{r}"]
-            kept = results_dir(results, root, run, steps)
-            done = steps if (kept / "score_synth48.json").exists() else current_step(run)
-            out.append(f"| {label} | {done}/{steps} | {_cell(kept / 'score_synth48.json')} | "
-                       f"{_cell(kept / 'score_synthreal48.json')} | {_cell(kept / 'score_real.json')} | "
-                       "not in our notes |")
+            done = steps if (kept[r] / "score_synth48.json").exists() else current_step(folders[f"{t}/{r}"])
+            cells = " | ".join(_cell(kept[r] / f"score_{name}.json") for name in SETS)
+            paper = "–" if t == "seeds" else "not in our notes"
+            out.append(f"| {label} | {done}/{steps} | {cells} | {paper} |")
+        if t == "seeds":
+            cells = " | ".join(_spread([k / f"score_{name}.json" for k in kept.values()]) for name in SETS)
+            out.append(f"| spread (max - min EPE) | | {cells} | – |")
         out.append("")
     return "\n".join(out)
 
@@ -135,7 +158,7 @@ def report(root: Path, results: Path, tables: list[str], steps: int) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", required=True, type=Path, help="RUNS: corpus, held-out set, reproduce/<table>/<row>")
-    ap.add_argument("--tables", default="table4,table5,table6")
+    ap.add_argument("--tables", default="table4,table5,table6,seeds")
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--results", type=Path, default=RESULTS,
                     help="where the finished runs' scores go (default docs/results in the repo)")
@@ -164,8 +187,9 @@ def main() -> int:
             kept = results_dir(args.results, args.root, run, args.steps)
             if (kept / "score_synth48.json").exists():
                 continue
+            seed = seed_of(key)
             if train_round_robin({key: run}, args.steps, args.steps, base, run_args={key: own[key]},
-                                 recipe_of=recipe) != 0:
+                                 recipe_of=lambda n, seed=seed: recipe(n, seed)) != 0:
                 return 1
             score(run, kept, sets, args.steps, args.threads)
     print(report(args.root, args.results, tables, args.steps))
