@@ -22,7 +22,7 @@ import torch
 from ivf.losses import model_loss
 from ivf.models import load
 from ivf.nn.blocks import CPUDepthwiseConv2d
-from ivf.training.trainer import batchnorm2d_names, freeze_batchnorm2d
+from ivf.training.components import batchnorm2d_names, freeze_batchnorm2d
 
 
 def make_step(name: str, size: str, batch: int, crop: tuple[int, int], iters: int, precision: str,

@@ -22,9 +22,10 @@ from ivf.errors import UserError
 from ivf.prediction import Prediction
 from ivf.training import Components, NonFiniteLossError, TrainConfig, train
 from ivf.training import state as state_mod
+from ivf.training.components import freeze_batchnorm2d
 from ivf.training.distributed import SampleStream, SeededSamples, collate_samples
 from ivf.training.state import atomic_save, load_training_state, read_state_file, save_training_state
-from ivf.training.trainer import freeze_batchnorm2d, make_scheduler
+from ivf.training.trainer import make_scheduler
 
 
 # ----- stand-ins following the model / loss / data / checkpoint interfaces -----
@@ -488,7 +489,7 @@ def test_symmetric_training_never_degrades_the_right_view(tmp_path):
     import argparse
 
     from ivf.commands.train import add_arguments, config_from_args
-    from ivf.training.trainer import build_components
+    from ivf.training.components import build_components
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)

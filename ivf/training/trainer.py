@@ -1,6 +1,7 @@
 """The training loop behind `ivf train`: IGEV's recipe (AdamW + OneCycle, grad clip 1.0; BatchNorm2d frozen where
-pretrained, see TrainConfig.batchnorm),
-autocast mixed precision, atomic resumable checkpoints, a NaN guard, signals, a CSV log and DDP.
+pretrained, see TrainConfig.batchnorm), autocast mixed precision, atomic resumable checkpoints, a NaN guard,
+a coordinated stop on signals, a CSV log and DDP. What it trains is built in ivf.training.components; the
+process around it (signals, threads, provenance) is ivf.training.process.
 
 Per step there is exactly one host sync: the loss, EPE, grad norm and stop flag are reduced over the ranks and
 read together, which the NaN guard (no optimizer step on a non-finite loss), the progress bar, the log and a
@@ -9,17 +10,10 @@ coordinated stop on SIGINT/SIGTERM all need.
 from __future__ import annotations
 
 import datetime
-import functools
 import gc
 import math
-import multiprocessing
-import os
-import platform
 import shutil
-import signal
-import subprocess
 import sys
-import threading
 import time
 import warnings
 from collections import deque
@@ -30,10 +24,17 @@ from typing import Any
 
 import torch
 from torch import nn
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 
 from ivf.errors import UserError
 from ivf.files import atomic_path
+from ivf.training.components import (
+    Components,
+    TrainStep,
+    batchnorm2d_names,
+    build_components,
+    freeze_batchnorm2d,
+)
 from ivf.training.config import TrainConfig
 from ivf.training.distributed import (
     DistContext,
@@ -48,6 +49,7 @@ from ivf.training.distributed import (
     shutdown_distributed,
     worker_init,
 )
+from ivf.training.process import StopRequest, default_threads, git_commit, hardware_string, worker_start_method
 from ivf.training.state import (
     LOG_NAME,
     CsvLog,
@@ -61,27 +63,10 @@ from ivf.training.state import (
 
 MODEL_NAME = "model.pt"
 WARMUP_PCT, LR_DIV = 0.01, 25.0  # OneCycle's warm-up share of the steps and its starting lr divisor (IGEV's)
-LossFn = Callable[..., tuple[torch.Tensor, dict[str, Any]]]
-SaveModelFn = Callable[[Path, nn.Module, dict[str, Any]], None]
 
 
 class NonFiniteLossError(UserError):
     """The loss (or the gradient norm) became NaN/inf: training stopped before the optimizer step."""
-
-
-@dataclass
-class Components:
-    """What a run trains, on what, with which loss, and how it saves weights (the CLI builds the real ones;
-    tests pass small stand-ins).
-
-    loss_fn(model_name, prediction, gt B,1,H,W, valid B,1,H,W bool) -> (scalar loss, metrics with "epe").
-    save_model(path, model, meta) writes the model checkpoint atomically.
-    """
-
-    model: nn.Module
-    dataset: Dataset
-    loss_fn: LossFn
-    save_model: SaveModelFn
 
 
 @dataclass(frozen=True)
@@ -92,69 +77,6 @@ class TrainResult:
     interrupted: bool
     out: Path
     last_loss: float
-
-
-def build_components(config: TrainConfig, device: torch.device, *, warm_start: bool) -> Components:
-    """The real model (ivf.models.load, `--init` weights when warm_start), augmented data set and loss of a config."""
-    import ivf.losses
-    import ivf.models
-    from ivf.data.augment import AugmentConfig, Augmentor
-    from ivf.data.datasets import build_dataset
-    from ivf.models.checkpoint import save_checkpoint
-
-    # fp32 weights; the trainer's autocast supplies the mixed precision
-    model = init_model(config, device, warm_start)
-    augment = Augmentor(AugmentConfig(crop=config.crop, max_disp=config.max_disp, degrade=config.degrade_right))
-    dataset = build_dataset(config.data, augment=augment, seed=config.seed, max_disp=config.max_disp)
-    loss_fn = functools.partial(ivf.losses.model_loss, max_disp=config.max_disp, gamma=config.gamma)
-    return Components(model=model, dataset=dataset, loss_fn=loss_fn, save_model=save_checkpoint)
-
-
-def init_model(config: TrainConfig, device: torch.device, warm_start: bool) -> nn.Module:
-    """The model of `config`; with --init, its weights: one checkpoint of the same architecture (strict), or
-    for ivf a comma-separated list of checkpoints (e.g. official IGEV and MC-Stereo) copied by name and shape."""
-    import ivf.models
-    from ivf.models.checkpoint import read_checkpoint
-    from ivf.models.checkpoint import warm_start as copy_matching
-
-    paths = [p for p in (config.init or "").split(",") if p] if warm_start else []
-    if len(paths) <= 1 and not (paths and config.model == "ivf"):
-        return ivf.models.load(config.model, checkpoint=paths[0] if paths else None, device=str(device),
-                               size=config.size, precision="fp32", random_weights=not paths,
-                               settings=config.settings)
-    model = ivf.models.load(config.model, device=str(device), size=config.size, precision="fp32",
-                            random_weights=True, settings=config.settings)
-    report = copy_matching(model, *[read_checkpoint(p).state_dict for p in paths])
-    total = len(model.state_dict())
-    print(f"ivf train: warm start copied {len(set(report['loaded']))} of {total} tensors from {', '.join(paths)} "
-          f"({len(report['skipped'])} source tensors did not fit)", file=sys.stderr)
-    if not report["loaded"]:
-        raise UserError(f"--init {config.init}: no tensor fits the {config.model} {config.size} model")
-    return model
-
-
-def batchnorm2d_names(model: nn.Module, policy: str) -> list[str]:
-    """The nn.BatchNorm2d layers to freeze under `policy` (TrainConfig.batchnorm), decided on the model as it
-    is at step 0: "frozen" all, "train" none, "auto" those whose running statistics are not a fresh layer's
-    (mean 0, var 1, never updated) — i.e. the ones a warm start (--init) filled."""
-    out = []
-    for name, module in model.named_modules():
-        if not isinstance(module, nn.BatchNorm2d) or policy == "train":
-            continue
-        fresh = (module.running_mean is None or (
-            not torch.count_nonzero(module.running_mean) and torch.all(module.running_var == 1)))
-        if policy == "frozen" or not fresh:
-            out.append(name)
-    return out
-
-
-def freeze_batchnorm2d(model: nn.Module, names: list[str] | None = None) -> None:
-    """IGEV's freeze_bn: nn.BatchNorm2d layers (all, or those named) in eval mode — running statistics fixed,
-    their affine parameters still train; BatchNorm3d in the hourglass keeps training."""
-    wanted = None if names is None else set(names)
-    for name, module in model.named_modules():
-        if isinstance(module, nn.BatchNorm2d) and (wanted is None or name in wanted):
-            module.eval()
 
 
 def make_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig, at_step: int = 0):
@@ -169,115 +91,9 @@ def make_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig, at_ste
     return scheduler
 
 
-class TrainStep(nn.Module):
-    """Forward + loss under autocast, as one module so DDP sees a plain (loss, epe) output.
-
-    batch: left/right/left_degraded B,3,H,W 0..255, disp B,1,H,W (NaN invalid), valid B,1,H,W bool.
-    Returns the scalar loss (float32) and the EPE as a 0-dim tensor (no host sync).
-    """
-
-    def __init__(self, model: nn.Module, loss_fn: LossFn, iters: int, precision: str, device: torch.device):
-        super().__init__()
-        self.model = model
-        self.loss_fn = loss_fn
-        self.iters = iters
-        self.device_type = device.type
-        self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
-
-    def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        disp = batch["disp"]
-        valid = batch["valid"].bool() & torch.isfinite(disp)  # B,1,H,W
-        gt = torch.nan_to_num(disp, nan=0.0)  # B,1,H,W; NaN would poison masked means
-        with torch.autocast(self.device_type, dtype=self.amp_dtype or torch.float32,
-                            enabled=self.amp_dtype is not None):
-            pred = self.model(batch["left"], batch["right"], iters=self.iters,
-                              left_degraded=batch.get("left_degraded"))
-            loss, metrics = self.loss_fn(self.model.name, pred, gt, valid)
-        epe = metrics.get("epe", float("nan"))
-        epe = epe.detach().float() if torch.is_tensor(epe) else torch.tensor(float(epe), device=loss.device)
-        return loss.float(), epe
-
-
-class StopRequest:
-    """SIGINT/SIGTERM handler: the first signal asks the loop to finish the current step, save and exit.
-
-    A repeated signal more than 2 s later aborts at once (KeyboardInterrupt; the last checkpoint stays intact);
-    repeats within 2 s are ignored, because torchrun forwards the terminal's Ctrl-C to workers that already got it.
-    """
-
-    def __init__(self, announce: Callable[[str], None]):
-        self.requested = False
-        self._first_at = 0.0
-        self._previous: dict[int, Any] = {}
-        self._announce = announce
-
-    def _handle(self, signum: int, _frame) -> None:
-        if not self.requested:
-            self.requested, self._first_at = True, time.monotonic()
-            self._announce(f"{signal.Signals(signum).name}: finishing this step, saving, then exiting "
-                           "(signal again to abort without saving)")
-        elif time.monotonic() - self._first_at > 2.0:
-            self.restore()
-            raise KeyboardInterrupt
-
-    def __enter__(self) -> StopRequest:
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._previous[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def restore(self) -> None:
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
-        self._previous.clear()
-
-    def __exit__(self, *exc) -> None:
-        self.restore()
-
-
-def hardware_string(ctx: DistContext, threads: int) -> str:
-    """e.g. '2 x NVIDIA H100 80GB HBM3' or 'Intel(R) Xeon(R) Processor, 2 threads x 1 process'."""
-    if ctx.device.type == "cuda":
-        return f"{ctx.world_size} x {torch.cuda.get_device_name(ctx.device)}"
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
-    except OSError:
-        pass
-    procs = f"{ctx.world_size} process{'es' if ctx.world_size > 1 else ''}"
-    return f"{cpu}, {threads} thread{'s' if threads > 1 else ''} x {procs}"
-
-
-def git_commit() -> str | None:
-    """The ivf source tree's commit hash (with '+dirty' for uncommitted changes), or None without git."""
-    root = Path(__file__).resolve().parents[2]
-    try:
-        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              timeout=5)
-        if head.returncode != 0:
-            return None
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
-
-
 def _copy_atomic(src: Path, dst: Path) -> None:
     with atomic_path(dst) as tmp:
         shutil.copyfile(src, tmp)
-
-
-def _default_threads(ctx: DistContext) -> int:
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, cores // ctx.local_world_size)
-
-
-def _worker_start_method() -> str | None:
-    """forkserver where the platform has it: a worker forked from a process that already ran OpenCV/OpenMP
-    threads can deadlock. Elsewhere (Windows) the platform default, spawn, is already safe."""
-    return "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else None
 
 
 class Trainer:
@@ -287,7 +103,7 @@ class Trainer:
         self.config, self.ctx = config, ctx
         self.out = Path(config.out)
         self.precision = config.resolved_precision
-        self.threads = config.threads or _default_threads(ctx)
+        self.threads = config.threads or default_threads(ctx)
         torch.set_num_threads(self.threads)
         if ctx.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
@@ -431,7 +247,7 @@ class Trainer:
             num_workers=cfg.workers, collate_fn=collate_samples, pin_memory=ctx.device.type == "cuda",
             persistent_workers=cfg.workers > 0, worker_init_fn=worker_init if cfg.workers > 0 else None,
             prefetch_factor=2 if cfg.workers > 0 else None,
-            multiprocessing_context=_worker_start_method() if cfg.workers > 0 else None,
+            multiprocessing_context=worker_start_method() if cfg.workers > 0 else None,
             generator=torch.Generator())  # own generator: creating the iterator must not draw from the global RNG
 
     def _meta(self) -> dict[str, Any]:
