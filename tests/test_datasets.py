@@ -9,16 +9,8 @@ import torch
 
 from ivf import io
 from ivf.data.augment import AugmentConfig, Augmentor
-from ivf.data.datasets import (
-    ETH3DDataset,
-    KITTIDataset,
-    MiddleburyDataset,
-    SceneDataset,
-    SceneFlowDataset,
-    SyntheticDataset,
-    build_dataset,
-    open_dataset,
-)
+from ivf.data.datasets import SceneDataset, SyntheticDataset, build_dataset, open_dataset
+from ivf.data.public import ETH3DDataset, KITTIDataset, MiddleburyDataset, SceneFlowDataset
 from ivf.data.synthetic import SyntheticConfig
 from ivf.errors import UserError
 

@@ -2,8 +2,10 @@
 
 Modules: `synthetic` (random layered scenes → rectified pairs with GT disparity and occlusion),
 `textures` (bundled photographs and procedural patterns), `augment` (IGEV's spatial/photometric
-augmentation + asymmetric degradation of the right view), `datasets` (torch datasets, `build_dataset`
-for the trainer's --data strings), `corpus` (pre-generated shards on disk, `CorpusDataset`).
+augmentation + asymmetric degradation of the right view), `stereo_dataset` (the sample format every
+dataset returns), `public` (SceneFlow, KITTI, Middlebury, ETH3D), `datasets` (shared-layout, synthetic and
+corpus datasets, `build_dataset` for the trainer's --data strings, `open_dataset` for evaluation), `corpus`
+(pre-generated shards on disk).
 
 Names are imported lazily so that generator worker processes do not pay for importing torch.
 """
@@ -19,10 +21,10 @@ _EXPORTS = {
     "Augmentor": "ivf.data.augment",
     "build_dataset": "ivf.data.datasets",
     "SyntheticDataset": "ivf.data.datasets",
-    "SceneFlowDataset": "ivf.data.datasets",
-    "KITTIDataset": "ivf.data.datasets",
-    "MiddleburyDataset": "ivf.data.datasets",
-    "ETH3DDataset": "ivf.data.datasets",
+    "SceneFlowDataset": "ivf.data.public",
+    "KITTIDataset": "ivf.data.public",
+    "MiddleburyDataset": "ivf.data.public",
+    "ETH3DDataset": "ivf.data.public",
     "SceneDataset": "ivf.data.datasets",
     "CorpusDataset": "ivf.data.datasets",
     "write_corpus": "ivf.data.corpus",

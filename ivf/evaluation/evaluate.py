@@ -241,7 +241,7 @@ def build_models(names: Sequence[str], checkpoints: Mapping[str, str | Path] | N
 def list_scenes(data: str | Path, fmt: str = "shared", limit: int | None = None) -> list[SceneRef]:
     """The scenes under `data`, sorted by name, loaded lazily. fmt: one of FORMATS.
 
-    "shared": every sub-folder with left.png (or `data` itself); the others use `ivf.data.datasets`.
+    "shared": every sub-folder with left.png (or `data` itself); the others use `ivf.data.datasets.open_dataset`.
     """
     root = Path(data)
     if fmt not in FORMATS:
