@@ -1,8 +1,8 @@
 """Datasets for training and evaluation: the shared scene layout, synthetic scenes (on the fly or the on-disk
 corpus), the trainer's --data parser (`build_dataset`) and the scenes `ivf eval` reads (`open_dataset`).
 
-The sample format and augmentation draws: ivf.data.stereo_dataset. Public benchmarks (SceneFlow, KITTI,
-Middlebury, ETH3D): ivf.data.public.
+Layouts read here (the sample format and augmentation draws: ivf.data.stereo_dataset; public benchmarks —
+SceneFlow, KITTI, Middlebury, ETH3D — : ivf.data.public):
   scenes      <root>/<scene>/left.png, right.png, disp.npy, calib.json (ivf.io.load_scene), or one scene folder
   corpus      a folder written by ivf.data.corpus (CorpusDataset); synthetic: generated on the fly
 """
