@@ -22,6 +22,7 @@ between two rows one short run can show.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import subprocess
 import sys
@@ -125,6 +126,7 @@ def _cell(path: Path) -> str:
     return f"{row['epe']:.2f} / {row['d1']:.1f}"
 
 
+# the sets each run is scored on (score_<set>.json): held-out synthetic, held-out realistic, shared real
 SETS = ("synth48", "synthreal48", "real")
 
 
@@ -182,14 +184,13 @@ def main() -> int:
         runs = {key: folder for folder, key in keys.items()}
         own = {key: run_args(*key.split("/")) for key in runs}
         base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads), "--data", f"corpus:{corpus}"]
-        sets = {"synth48": synth, "synthreal48": synthreal, "real": args.real}
+        sets = dict(zip(SETS, (synth, synthreal, args.real)))  # score_<set>.json, in SETS' order
         for key, run in runs.items():  # one run to its end, scored, then the next: a lost machine loses one
             kept = results_dir(args.results, args.root, run, args.steps)
             if (kept / "score_synth48.json").exists():
                 continue
-            seed = seed_of(key)
             if train_round_robin({key: run}, args.steps, args.steps, base, run_args={key: own[key]},
-                                 recipe_of=lambda n, seed=seed: recipe(n, seed)) != 0:
+                                 recipe_of=functools.partial(recipe, seed=seed_of(key))) != 0:
                 return 1
             score(run, kept, sets, args.steps, args.threads)
     print(report(args.root, args.results, tables, args.steps))

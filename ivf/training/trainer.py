@@ -404,19 +404,19 @@ def train(config: TrainConfig, components: Components | None = None, *, stop_at:
         trainer = Trainer(config, ctx, components)
         result = trainer.run(stop_at=stop_at, on_step=on_step)
     except BaseException:
-        _release(trainer)
-        shutdown_distributed(ctx, wait=False)  # no barrier: a rank that failed alone must not hang the others
+        _leave(ctx, trainer, wait=False)  # no barrier: a rank that failed alone must not hang the others
         raise
-    _release(trainer)
-    shutdown_distributed(ctx)
+    _leave(ctx, trainer, wait=True)
     return result
 
 
-def _release(trainer: Trainer | None) -> None:
-    """Free the DDP wrapper (its reducer holds the process group) before the group is destroyed. The trainer can sit
-    in a reference cycle (torch's lazy imports keep a frame of its __init__), so without this the reducer and gloo's
+def _leave(ctx: DistContext, trainer: Trainer | None, wait: bool) -> None:
+    """Leave the process group, first freeing the DDP wrapper (its reducer holds the group). The trainer can sit in
+    a reference cycle (torch's lazy imports keep a frame of its __init__), so without this the reducer and gloo's
     threads lived on until a later collection - at interpreter exit a rank could abort ("terminate called without
     an active exception", seen once in CI)."""
-    if trainer is not None:
-        trainer.step_module = nn.Identity()
-    gc.collect()
+    if ctx.distributed:
+        if trainer is not None:
+            trainer.step_module = nn.Identity()
+        gc.collect()
+    shutdown_distributed(ctx, wait=wait)
