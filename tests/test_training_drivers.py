@@ -61,3 +61,34 @@ def test_the_near_data_variant_reads_a_corpus_the_generator_cli_can_write(tmp_pa
     for flag, value in (("--count", "2"), ("--height", "32"), ("--width", "48")):
         small[small.index(flag) + 1] = value
     assert corpus_main(["--out", str(tmp_path / "near"), "--max-disp", "24"] + small) == 0
+
+
+def test_the_data_switch_trial_branches_the_long_run_and_trains_it_on_the_variant_data(tmp_path, monkeypatch):
+    import data_switch_trial as dst
+
+    long_run = tmp_path / "recipe2" / "igev_small"
+    save_training_state(long_run, {"step": 6000})
+    (long_run / "model_step006000.pt").write_bytes(b"kept milestone")  # not copied: the branch keeps its own
+    calls: list[dict] = []
+    monkeypatch.setattr(dst.subprocess, "run", lambda cmd, *a, **k: subprocess.CompletedProcess(cmd, 0))
+    monkeypatch.setattr(dst, "train_round_robin", lambda runs, steps, chunk, base, sets, threads, **kw:
+                        calls.append({"runs": runs, "steps": steps, "base": base, **kw}) or 0)
+    argv = ["data_switch_trial.py", "--root", str(tmp_path), "--run", "igev", "--at", "6000", "--steps", "2000"]
+    monkeypatch.setattr(sys, "argv", argv)
+    assert dst.main() == 0
+    trial = tmp_path / "switch" / "near_data" / "igev_small"
+    assert tsm.current_step(trial) == 6000 and not (trial / "model_step006000.pt").exists()
+    (call,) = calls
+    assert call["runs"] == {"igev": trial} and call["steps"] == 8000  # stops 2,000 steps on
+    own = call["run_args"]["igev"]
+    assert own[own.index("--data") + 1] == f"corpus:{tmp_path}/corpus_235x304,corpus:{tmp_path}/corpus_near_235x304*4"
+    shared = call["recipe_of"](8000)
+    assert shared[shared.index("--steps") + 1] == "30000"  # the long run's own OneCycle schedule, not 8,000 steps
+    # a long run that stands elsewhere is refused rather than branched at the wrong step
+    monkeypatch.setattr(sys, "argv", argv[:5] + ["--at", "4000", "--variant", "real_data"])
+    try:
+        dst.main()
+    except SystemExit as exc:
+        assert "not 4000" in str(exc)
+    else:
+        raise AssertionError("a branch at the wrong step was not refused")

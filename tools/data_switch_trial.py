@@ -1,0 +1,124 @@
+"""Data-switch trial (issue 14): would a data change help the long runs if it entered them midway?
+
+    .venv/bin/python tools/data_switch_trial.py --root RUNS --run igev --at 6000 --steps 2000 --variant near_data
+    .venv/bin/python tools/data_switch_trial.py --root RUNS --run igev --at 6000 --steps 2000 --variant near_data \
+        --report
+
+A recipe ablation (tools/recipe_ablation.py) trains every variant from scratch; a data change found by it could
+then only enter the five like-for-like runs of tools/train_recipe2.py by restarting them. This trial asks the
+question the long runs face instead: one long run's state at step --at is copied to
+RUNS/switch/<variant>/<run>_small and trained --steps further on the variant's data (its `--data` in
+recipe_ablation.VARIANTS, every other option the long run's own: same schedule, seed and recipe), while the long
+run itself goes on over the same steps on the unchanged data (its own driver). Both are then scored on the two
+held-out synthetic sets (plain and `--style real`; k = 1 and 4, grey, 8 iterations) and --report prints them
+side by side with the mean of the four EPE cells.
+
+Rule, fixed before any score is seen: the variant's data joins all five long runs from step --at if its mean of
+the four held-out EPE cells at step --at + --steps is lower than the long run's own. The real scenes in
+../shared/data/stereo are never read here.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from recipe_ablation import EXTRA_CORPORA, VARIANTS
+from train_recipe2 import MILESTONE, RUNS, recipe
+from train_small_models import RESULTS, current_step, train_round_robin
+
+SCHEDULE = 30000  # the long runs' OneCycle length (tools/train_recipe2.py --steps)
+CELLS = [("plain", 1), ("plain", 4), ("real", 1), ("real", 4)]
+
+
+def variant_data(variant: str, root: Path) -> str:
+    """The variant's --data spec (its one home: recipe_ablation.VARIANTS), with {root} filled in."""
+    args = VARIANTS[variant][1]
+    if "--data" not in args:
+        raise SystemExit(f"variant {variant} changes no data (it has no --data): choose one that does")
+    return args[args.index("--data") + 1].replace("{root}", str(root))
+
+
+def branch(long_run: Path, dest: Path, at: int) -> None:
+    """Copy the long run's state at step `at` to `dest` (once; a half-done copy is never taken for a run)."""
+    if dest.exists():
+        return
+    if current_step(long_run) != at:
+        raise SystemExit(f"{long_run} is at step {current_step(long_run)}, not {at}: branch it when its driver "
+                         f"has stopped there (or pass --at {current_step(long_run)})")
+    tmp = dest.with_name(dest.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(long_run, tmp, ignore=shutil.ignore_patterns("model_step*.pt", "synthval_*.json"))
+    tmp.rename(dest)
+
+
+def epe_cells(run_folder: Path, model: str, step: int) -> list[float | None]:
+    """EPE px of the four cells from the driver-style scores RUN/synthval_<set>_stepNNNNNN.json."""
+    cells: list[float | None] = []
+    for name, factor in CELLS:
+        path = run_folder / f"synthval_{name}_step{step:06d}.json"
+        row = None
+        if path.exists():
+            summary = json.loads(path.read_text())["summary"]
+            row = next((r for r in summary if r["model"] == model and float(r["factor"]) == factor
+                        and r["color"] == "gray"), None)
+        cells.append(None if row is None else float(row["epe"]))
+    return cells
+
+
+def report(run: str, variant: str, at: int, steps: int) -> str:
+    """Markdown: the long run and the trial at --at and --at + --steps, the four cells and their mean."""
+    model = RUNS[run][1]
+    long_scores = RESULTS / "recipe2" / f"{run}_small"
+    trial_scores = RESULTS / "switch" / variant / f"{run}_small"
+    head = ["run", "data", "step"] + [f"{s} k={k}" for s, k in CELLS] + ["mean"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    rows = [("long run", "unchanged", long_scores, at), ("long run", "unchanged", long_scores, at + steps),
+            ("trial", variant, trial_scores, at + steps)]
+    for label, data, folder, step in rows:
+        cells = epe_cells(folder, model, step)
+        mean = "–" if None in cells else f"{sum(cells) / len(cells):.2f}"
+        shown = ["–" if c is None else f"{c:.2f}" for c in cells]
+        lines.append("| " + " | ".join([f"{run} {label}", data, str(step)] + shown + [mean]) + " |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--root", required=True, type=Path, help="RUNS: corpora, held-out sets, recipe2/<run>_small")
+    ap.add_argument("--run", default="igev", help=f"the long run to branch, one of {', '.join(RUNS)}")
+    ap.add_argument("--at", type=int, required=True, help="the step the long run stands at (a milestone)")
+    ap.add_argument("--steps", type=int, default=MILESTONE, help="steps to train the branch on")
+    ap.add_argument("--variant", default="near_data", help="a recipe_ablation variant that changes --data")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--report", action="store_true", help="only print the comparison so far")
+    args = ap.parse_args()
+    if args.run not in RUNS:
+        ap.error(f"--run: choose from {', '.join(RUNS)}")
+    if args.variant not in VARIANTS:
+        ap.error(f"--variant: choose from {', '.join(VARIANTS)}")
+    if not args.report:
+        data = variant_data(args.variant, args.root)
+        gen = [sys.executable, "-m", "ivf.data.corpus", "--workers", str(args.threads), "--out"]
+        for folder, opts in EXTRA_CORPORA.items():
+            if folder in data and subprocess.run(gen + [str(args.root / folder)] + opts).returncode != 0:
+                return 1
+        trial = args.root / "switch" / args.variant / f"{args.run}_small"
+        branch(args.root / "recipe2" / f"{args.run}_small", trial, args.at)
+        sets = {"plain": args.root / "synthval_235x304", "real": args.root / "synthreal_235x304"}
+        base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads)]
+        status = train_round_robin({args.run: trial}, args.at + args.steps, MILESTONE, base, sets, args.threads,
+                                   run_args={args.run: RUNS[args.run] + ["--data", data]},
+                                   recipe_of=lambda _: recipe(SCHEDULE), keep=RESULTS / "switch" / args.variant)
+        if status != 0:
+            return status
+    print(report(args.run, args.variant, args.at, args.steps))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
