@@ -92,3 +92,18 @@ def test_the_data_switch_trial_branches_the_long_run_and_trains_it_on_the_varian
         assert "not 4000" in str(exc)
     else:
         raise AssertionError("a branch at the wrong step was not refused")
+
+
+def test_train_recipe2_until_stops_the_runs_early_on_their_full_schedule(tmp_path, monkeypatch):
+    import train_recipe2 as tr2
+
+    calls: list[dict] = []
+    monkeypatch.setattr(tr2.subprocess, "run", lambda cmd, *a, **k: subprocess.CompletedProcess(cmd, 0))
+    monkeypatch.setattr(tr2, "evaluate_milestones", lambda *a, **k: None)
+    monkeypatch.setattr(tr2, "train_round_robin", lambda runs, steps, *a, **kw: calls.append({"steps": steps, **kw})
+                        or 0)
+    monkeypatch.setattr(sys, "argv", ["train_recipe2.py", "--root", str(tmp_path), "--models", "igev",
+                                      "--until", "8000", "--continue-from", ""])
+    assert tr2.main() == 0
+    shared = calls[0]["recipe_of"](8000)
+    assert calls[0]["steps"] == 8000 and shared[shared.index("--steps") + 1] == "30000"

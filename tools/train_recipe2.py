@@ -1,6 +1,6 @@
 """The like-for-like small models by the issue-14 recipe, round-robin and resumable (issue 14, deliverables 3-4).
 
-    .venv/bin/python tools/train_recipe2.py --root RUNS [--steps 30000] [--chunk 250] [--models ...]
+    .venv/bin/python tools/train_recipe2.py --root RUNS [--steps 30000] [--chunk 2000] [--models ...] [--until STEP]
 
 Five runs, one recipe, the same data in the same order: `ivf`, `igev`, `mc`, `mc+a` (MC-Stereo trained on its
 own inputs I_L', I_R up) and `igev_sym` (IGEV trained without the right-view degradation: the paper's
@@ -66,6 +66,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", required=True, type=Path, help="RUNS: corpora, held-out sets, recipe2/<run>_small")
     ap.add_argument("--steps", type=int, default=30000)
+    ap.add_argument("--until", type=int, default=None, metavar="STEP",
+                    help="stop when the chosen runs reach STEP (their schedule stays --steps long)")
     ap.add_argument("--chunk", type=int, default=MILESTONE, help="steps a run advances before the next one's turn")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--models", default=",".join(RUNS), help=f"comma-separated of {', '.join(RUNS)}")
@@ -86,8 +88,8 @@ def main() -> int:
     base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads), "--data", f"corpus:{corpus}"]
     runs = {n: args.root / "recipe2" / f"{n}_small" for n in names}
     kept = {n: Path(args.continue_from) / milestone_file(n) for n in names} if args.continue_from else {}
-    status = train_round_robin(runs, args.steps, args.chunk, base, sets, args.threads,
-                               run_args={n: RUNS[n] for n in names}, recipe_of=recipe,
+    status = train_round_robin(runs, min(args.until or args.steps, args.steps), args.chunk, base, sets, args.threads,
+                               run_args={n: RUNS[n] for n in names}, recipe_of=lambda _: recipe(args.steps),
                                continue_from={n: p for n, p in kept.items() if p.is_file()},
                                keep=RESULTS / "recipe2")
     for n in names:  # catch up on milestones a stopped driver missed
