@@ -89,7 +89,7 @@ def test_the_data_switch_trial_branches_the_long_run_and_trains_it_on_the_varian
     try:
         dst.main()
     except SystemExit as exc:
-        assert "not 4000" in str(exc)
+        assert "no training state at step 4000" in str(exc)
     else:
         raise AssertionError("a branch at the wrong step was not refused")
 
@@ -107,3 +107,16 @@ def test_train_recipe2_until_stops_the_runs_early_on_their_full_schedule(tmp_pat
     assert tr2.main() == 0
     shared = calls[0]["recipe_of"](8000)
     assert calls[0]["steps"] == 8000 and shared[shared.index("--steps") + 1] == "30000"
+
+
+def test_the_data_switch_trial_branches_from_state_prev_once_the_long_run_has_gone_on(tmp_path):
+    import data_switch_trial as dst
+
+    from ivf.training.state import load_training_state
+
+    long_run = tmp_path / "igev_small"
+    save_training_state(long_run, {"step": 6000})
+    save_training_state(long_run, {"step": 6250})  # the unchanged arm's next checkpoint: 6,000 is now state_prev
+    dst.branch(long_run, tmp_path / "trial", 6000)
+    assert load_training_state(tmp_path / "trial")["step"] == 6000
+    assert not (tmp_path / "trial" / "state_prev.pt").exists()

@@ -30,6 +30,8 @@ from recipe_ablation import EXTRA_CORPORA, VARIANTS
 from train_recipe2 import MILESTONE, RUNS, recipe
 from train_small_models import RESULTS, current_step, train_round_robin
 
+from ivf.training.state import PREV_STATE_NAME, STATE_NAME, read_state_file
+
 SCHEDULE = 30000  # the long runs' OneCycle length (tools/train_recipe2.py --steps)
 CELLS = [("plain", 1), ("plain", 4), ("real", 1), ("real", 4)]
 
@@ -43,16 +45,22 @@ def variant_data(variant: str, root: Path) -> str:
 
 
 def branch(long_run: Path, dest: Path, at: int) -> None:
-    """Copy the long run's state at step `at` to `dest` (once; a half-done copy is never taken for a run)."""
+    """Copy the long run at step `at` to `dest` (once; a half-done copy is never taken for a run).
+
+    The state at `at` is the long run's state.pt, or its state_prev.pt once the run has gone on one checkpoint
+    (--ckpt-every) past it, so the branch can be made while the unchanged arm already trains."""
     if dest.exists():
         return
-    if current_step(long_run) != at:
-        raise SystemExit(f"{long_run} is at step {current_step(long_run)}, not {at}: branch it when its driver "
-                         f"has stopped there (or pass --at {current_step(long_run)})")
+    states = [long_run / name for name in (STATE_NAME, PREV_STATE_NAME)]
+    found = [p for p in states if p.is_file() and int(read_state_file(p)["step"]) == at]
+    if not found:
+        raise SystemExit(f"{long_run} holds no training state at step {at} (it is at {current_step(long_run)}): "
+                         f"branch it at a step its state.pt or state_prev.pt holds")
     tmp = dest.with_name(dest.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copytree(long_run, tmp, ignore=shutil.ignore_patterns("model_step*.pt", "synthval_*.json"))
+    shutil.copytree(long_run, tmp, ignore=shutil.ignore_patterns("state*.pt", "model_step*.pt", "synthval_*.json"))
+    shutil.copy2(found[0], tmp / STATE_NAME)  # (the CSV log is cut back to `at` when the branch resumes)
     tmp.rename(dest)
 
 
