@@ -58,10 +58,19 @@ def write_image(path: str | Path, img: np.ndarray) -> Path:
         arr = np.clip(np.rint(arr.astype(np.float32)), 0, 255).astype(np.uint8)
     if arr.ndim == 3 and arr.shape[2] == 3:
         arr = cv2.cvtColor(arr, cv2.COLOR_RGB2BGR)
+    return _imwrite(path, arr)
+
+
+def _imwrite(path: str | Path, arr: np.ndarray) -> Path:
+    """cv2.imwrite into a folder made if missing (arr in OpenCV's channel order); a failure is a UserError."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(p), arr):
-        raise UserError(f"could not write image {p}")
+    try:
+        written = cv2.imwrite(str(p), arr)
+    except cv2.error as exc:  # e.g. no writer for the extension
+        raise UserError(f"could not write {p}: {exc.err or exc}; use .png (or another image extension)") from exc
+    if not written:
+        raise UserError(f"could not write {p}: check that its folder is writable")
     return p
 
 
@@ -143,11 +152,7 @@ def write_kitti_disparity(path: str | Path, disp: np.ndarray) -> Path:
     valid = np.isfinite(d) & (d > 0)
     raw = np.zeros(d.shape, np.uint16)
     raw[valid] = np.clip(np.rint(d[valid] * 256.0), 1, 65535).astype(np.uint16)
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(p), raw):
-        raise UserError(f"could not write {p}")
-    return p
+    return _imwrite(path, raw)
 
 
 def read_disparity(path: str | Path) -> np.ndarray:

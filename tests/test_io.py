@@ -212,3 +212,12 @@ def test_gt_photometric_warp(scene_dir):
         warped = cv2.remap(right, xs - np.nan_to_num(v), ys, cv2.INTER_LINEAR)
         mae[name] = float(np.abs(warped - left)[ok].mean())
     assert min(mae, key=mae.get) == "gt", mae
+
+
+def test_writing_an_image_to_an_unknown_extension_is_a_clear_error(tmp_path):
+    from ivf.io import write_image, write_kitti_disparity
+
+    with pytest.raises(UserError, match="could not write .*x.foo.*use .png"):
+        write_image(tmp_path / "x.foo", np.zeros((4, 4), np.uint8))
+    with pytest.raises(UserError, match="could not write"):
+        write_kitti_disparity(tmp_path / "d.foo", np.ones((4, 4), np.float32))
