@@ -94,7 +94,7 @@ def test_the_data_switch_trial_branches_the_long_run_and_trains_it_on_the_varian
         raise AssertionError("a branch at the wrong step was not refused")
 
 
-def test_train_recipe2_until_stops_the_runs_early_on_their_full_schedule(tmp_path, monkeypatch):
+def test_train_recipe2_switches_every_run_s_data_at_the_same_step_and_until_stops_early(tmp_path, monkeypatch):
     import train_recipe2 as tr2
 
     calls: list[dict] = []
@@ -102,11 +102,20 @@ def test_train_recipe2_until_stops_the_runs_early_on_their_full_schedule(tmp_pat
     monkeypatch.setattr(tr2, "evaluate_milestones", lambda *a, **k: None)
     monkeypatch.setattr(tr2, "train_round_robin", lambda runs, steps, *a, **kw: calls.append({"steps": steps, **kw})
                         or 0)
-    monkeypatch.setattr(sys, "argv", ["train_recipe2.py", "--root", str(tmp_path), "--models", "igev",
+    monkeypatch.setattr(tr2, "DATA_PHASES", [(0, "corpus:{root}/a"), (6000, "corpus:{root}/a,corpus:{root}/b*4")])
+    monkeypatch.setattr(sys, "argv", ["train_recipe2.py", "--root", str(tmp_path), "--models", "igev,mc",
                                       "--until", "8000", "--continue-from", ""])
     assert tr2.main() == 0
-    shared = calls[0]["recipe_of"](8000)
-    assert calls[0]["steps"] == 8000 and shared[shared.index("--steps") + 1] == "30000"
+    assert [c["steps"] for c in calls] == [6000, 8000]  # every run to the switch, then on to --until
+    data = [{n: a[a.index("--data") + 1] for n, a in c["run_args"].items()} for c in calls]
+    assert data == [{"igev": f"corpus:{tmp_path}/a", "mc": f"corpus:{tmp_path}/a"},
+                    {"igev": f"corpus:{tmp_path}/a,corpus:{tmp_path}/b*4",
+                     "mc": f"corpus:{tmp_path}/a,corpus:{tmp_path}/b*4"}]
+    shared = calls[0]["recipe_of"](6000)
+    assert shared[shared.index("--steps") + 1] == "30000"  # the full schedule, whatever the stop
+    calls.clear()
+    monkeypatch.setattr(sys, "argv", sys.argv[:-4] + ["--until", "4000", "--continue-from", ""])
+    assert tr2.main() == 0 and [c["steps"] for c in calls] == [4000]  # the switch not reached: one phase
 
 
 def test_the_data_switch_trial_branches_from_state_prev_once_the_long_run_has_gone_on(tmp_path):

@@ -26,7 +26,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from recipe_ablation import EXTRA_CORPORA, VARIANTS
+from recipe_ablation import EXTRA_CORPORA, VARIANTS, variant_data
 from train_recipe2 import MILESTONE, RUNS, recipe
 from train_small_models import RESULTS, current_step, train_round_robin
 
@@ -34,14 +34,6 @@ from ivf.training.state import PREV_STATE_NAME, STATE_NAME, read_state_file
 
 SCHEDULE = 30000  # the long runs' OneCycle length (tools/train_recipe2.py --steps)
 CELLS = [("plain", 1), ("plain", 4), ("real", 1), ("real", 4)]
-
-
-def variant_data(variant: str, root: Path) -> str:
-    """The variant's --data spec (its one home: recipe_ablation.VARIANTS), with {root} filled in."""
-    args = VARIANTS[variant][1]
-    if "--data" not in args:
-        raise SystemExit(f"variant {variant} changes no data (it has no --data): choose one that does")
-    return args[args.index("--data") + 1].replace("{root}", str(root))
 
 
 def branch(long_run: Path, dest: Path, at: int) -> None:
@@ -110,7 +102,10 @@ def main() -> int:
     if args.variant not in VARIANTS:
         ap.error(f"--variant: choose from {', '.join(VARIANTS)}")
     if not args.report:
-        data = variant_data(args.variant, args.root)
+        data = variant_data(args.variant)
+        if data is None:
+            ap.error(f"variant {args.variant} changes no data (it has no --data): choose one that does")
+        data = data.replace("{root}", str(args.root))
         gen = [sys.executable, "-m", "ivf.data.corpus", "--workers", str(args.threads), "--out"]
         for folder, opts in EXTRA_CORPORA.items():
             if folder in data and subprocess.run(gen + [str(args.root / folder)] + opts).returncode != 0:

@@ -60,6 +60,12 @@ REAL_SYNTH = ["--style", "real", "--scenes", "--count", "48", "--height", "235",
 EVAL = ["--factors", "1,4", "--color", "gray", "--iters", "8"]
 
 
+def variant_data(name: str) -> str | None:
+    """A variant's own --data spec, with its {root} placeholder for RUNS (None: it reads the shared corpus)."""
+    args = VARIANTS[name][1]
+    return args[args.index("--data") + 1] if "--data" in args else None
+
+
 def recipe(steps: int) -> list[str]:
     """The options every variant shares (its own --lr, --set, --batchnorm come first and win)."""
     return ["--size", "small", "--steps", str(steps), "--batch", "4", "--crop", "192", "256", "--iters", "8",

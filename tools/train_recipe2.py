@@ -29,7 +29,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from recipe_ablation import REAL_CORPUS, REAL_SYNTH
+from recipe_ablation import EXTRA_CORPORA, REAL_SYNTH
 from train_small_models import CORPUS, RESULTS, SYNTH, evaluate_milestones, train_round_robin
 
 from ivf.models import checkpoint_stem
@@ -44,6 +44,11 @@ RUNS = {
     "mc+a": ["--model", "mc+a"],
     "igev_sym": ["--model", "igev", "--symmetric"],
 }
+# The runs' data by step ({root} = RUNS): from each start step on, every run reads that --data, so the five runs
+# switch at the same step and stay like for like. One phase so far: the data-switch trial (tools/data_switch_trial.py,
+# README "Where the errors lie") put half the samples on near-surface scenes from igev's step 6,000 and lost
+# (mean held-out EPE at 8,000: 4.18 px against 3.84 unchanged), so the plain corpus stays.
+DATA_PHASES: list[tuple[int, str]] = [(0, "corpus:{root}/corpus_235x304")]
 
 MILESTONES = Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / "milestones"
 
@@ -78,20 +83,30 @@ def main() -> int:
     names = [n for n in args.models.split(",") if n]
     if any(n not in RUNS for n in names):
         ap.error(f"--models: choose from {', '.join(RUNS)}")
-    corpus, real = args.root / "corpus_235x304", args.root / "corpus_real_235x304"
+    corpus = args.root / "corpus_235x304"
     sets = {"plain": args.root / "synthval_235x304", "real": args.root / "synthreal_235x304"}
+    phases = [(start, spec.replace("{root}", str(args.root))) for start, spec in DATA_PHASES]
     gen = [sys.executable, "-m", "ivf.data.corpus", "--workers", str(args.threads), "--out"]
-    for cmd in (gen + [str(corpus)] + CORPUS, gen + [str(real)] + REAL_CORPUS, gen + [str(sets["plain"])] + SYNTH,
-                gen + [str(sets["real"])] + REAL_SYNTH):
+    cmds = [gen + [str(corpus)] + CORPUS, gen + [str(sets["plain"])] + SYNTH, gen + [str(sets["real"])] + REAL_SYNTH]
+    cmds += [gen + [str(args.root / folder)] + opts for folder, opts in EXTRA_CORPORA.items()
+             if any(folder in spec for _, spec in phases)]  # the extra corpora a phase reads
+    for cmd in cmds:
         if subprocess.run(cmd).returncode != 0:
             return 1
-    base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads), "--data", f"corpus:{corpus}"]
+    base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads)]
     runs = {n: args.root / "recipe2" / f"{n}_small" for n in names}
     kept = {n: Path(args.continue_from) / milestone_file(n) for n in names} if args.continue_from else {}
-    status = train_round_robin(runs, min(args.until or args.steps, args.steps), args.chunk, base, sets, args.threads,
-                               run_args={n: RUNS[n] for n in names}, recipe_of=lambda _: recipe(args.steps),
-                               continue_from={n: p for n, p in kept.items() if p.is_file()},
-                               keep=RESULTS / "recipe2")
+    stop = min(args.until or args.steps, args.steps)
+    status = 0
+    for i, (start, data) in enumerate(phases):  # each phase takes every run to the next phase's start
+        end = min(stop, phases[i + 1][0]) if i + 1 < len(phases) else stop
+        if status != 0 or end <= start:
+            continue
+        status = train_round_robin(runs, end, args.chunk, base, sets, args.threads,
+                                   run_args={n: RUNS[n] + ["--data", data] for n in names},
+                                   recipe_of=lambda _: recipe(args.steps),
+                                   continue_from={n: p for n, p in kept.items() if p.is_file()},
+                                   keep=RESULTS / "recipe2")
     for n in names:  # catch up on milestones a stopped driver missed
         evaluate_milestones(RUNS[n][1], runs[n], sets, args.threads, RESULTS / "recipe2")
     return status
