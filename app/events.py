@@ -14,6 +14,7 @@ from app.run import pushed, pushed_run, run_stream
 from app.samples import Sample, by_name, default_sample
 from app.session import Pair, RunSettings, Session
 from app.sinks import METRIC_COLUMNS
+from ivf.degradation import Degradation
 from ivf.errors import UserError
 
 
@@ -48,9 +49,9 @@ class Request:
         return cls(**{k: v for k, v in values.items() if k in known})
 
     def settings(self, *, probe: bool = True) -> RunSettings:
-        return RunSettings(models=tuple(self.models or ()), factor=float(self.factor), color=self.color,
-                           blur_sigma=float(self.blur or 0), noise_sigma=float(self.noise or 0),
-                           jpeg_quality=int(self.jpeg) if self.jpeg else None, iters=int(self.iters),
+        spec = Degradation(factor=float(self.factor), color=self.color, blur_sigma=float(self.blur or 0),
+                           noise_sigma=float(self.noise or 0), jpeg_quality=int(self.jpeg) if self.jpeg else None)
+        return RunSettings(models=tuple(self.models or ()), degradation=spec, iters=int(self.iters),
                            phase2_start=int(self.phase2) if self.phase2 else None,
                            probe=parse_probe(self.probe_text) if probe else None, probe_cases=bool(self.cases))
 

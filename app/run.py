@@ -72,7 +72,7 @@ def prepare(pair: Pair, settings: RunSettings, *, check: bool = True) -> Prepare
     warnings = list(pair.notices)
     given = pair.given_spec
     if given.is_identity:
-        spec, simulated, right_original = settings.degradation(), True, right3
+        spec, simulated, right_original = settings.degradation, True, right3
         right_given = degrade(right3, spec)
     else:  # a real asymmetric rig: use as given
         spec, simulated, right_original, right_given = given, False, None, right3

@@ -20,7 +20,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from app.cache import ResultCache
-from ivf.degradation import COLOR_MODES, Degradation
+from ivf.degradation import Degradation
 from ivf.errors import UserError
 from ivf.models import NETWORKS
 
@@ -30,19 +30,16 @@ MAX_ITERS = 64
 
 @dataclass(frozen=True)
 class RunSettings:
-    """What the page asks for. factor/color/blur/noise/jpeg: the simulated degradation of the right view
-    (ignored when the right view given is already smaller or grey: then it is inferred). iters: refinement
-    iterations of the networks; phase2_start: IVF's first phase-2 iteration (None = the model's default);
-    probe: (x, y) pixel of the cost probe in left-image pixels (None = image centre); probe_cases: also build
-    the ideal / asymmetric / degraded-symmetric cost volumes (three extra volume passes per network)."""
+    """What the page asks for. degradation: the simulated degradation of the right view (ignored when the
+    right view given is already smaller or grey: then it is inferred). iters: refinement iterations of the
+    networks (the page's default is the shipped small models' own, 8); phase2_start: IVF's first phase-2
+    iteration (None = the model's default); probe: (x, y) pixel of the cost probe in left-image pixels (None =
+    image centre); probe_cases: also build the ideal / asymmetric / degraded-symmetric cost volumes (three
+    extra volume passes per network)."""
 
     models: tuple[str, ...] = ("sgbm",)
-    factor: float = 1.0
-    color: str = "rgb"
-    blur_sigma: float = 0.0
-    noise_sigma: float = 0.0
-    jpeg_quality: int | None = None
-    iters: int = 16
+    degradation: Degradation = field(default_factory=Degradation)
+    iters: int = 8
     phase2_start: int | None = None
     probe: tuple[int, int] | None = None
     probe_cases: bool = True
@@ -59,15 +56,8 @@ class RunSettings:
             raise UserError(f"iterations must be in 1..{MAX_ITERS}, got {self.iters}")
         if self.phase2_start is not None and not 1 <= int(self.phase2_start) <= MAX_ITERS + 1:
             raise UserError(f"phase-2 start must be in 1..{MAX_ITERS + 1}, got {self.phase2_start}")
-        if self.color not in COLOR_MODES:
-            raise UserError(f"unknown colour mode {self.color!r}: choose one of {', '.join(COLOR_MODES)}")
-        self.degradation()  # validates factor, sigmas and JPEG quality
-
-    def degradation(self) -> Degradation:
-        """The simulator spec for the right view."""
-        return Degradation(factor=float(self.factor), color=self.color, blur_sigma=float(self.blur_sigma),
-                           noise_sigma=float(self.noise_sigma),
-                           jpeg_quality=None if not self.jpeg_quality else int(self.jpeg_quality))
+        if not isinstance(self.degradation, Degradation):  # the spec validates its own fields
+            raise UserError(f"degradation must be an ivf.degradation.Degradation, got {type(self.degradation)}")
 
     def ordered_models(self) -> tuple[str, ...]:
         """SGBM first (its disparity streams within a second), then the networks in MODEL_NAMES order."""

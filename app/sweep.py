@@ -36,11 +36,12 @@ def sweep_stream(session: Session, pair: Pair, settings: RunSettings, factors) -
         run_id = time.strftime("sweep-%Y%m%d-%H%M%S")
         rrd = session.out_dir / f"{run_id}.rrd"
         rows: list[dict] = []
-        yield SweepUpdate(f"sweep over k = {', '.join(f'{f:g}' for f in factors)} ({settings.color}) …", rows)
+        ks = ", ".join(f"{f:g}" for f in factors)
+        yield SweepUpdate(f"sweep over k = {ks} ({settings.degradation.color}) …", rows)
         models = settings.ordered_models()
         with rerun_log.SweepLog(run_id, rrd, list(models), viewer_url=session.viewer_url) as log:
             for k in factors:
-                at_k = replace(settings, factor=k, probe=None)
+                at_k = replace(settings, degradation=replace(settings.degradation, factor=k), probe=None)
                 prep = prepare(pair, at_k, check=False)
                 for name in models:
                     res, cached = run_model(session, pair, prep, at_k, name)

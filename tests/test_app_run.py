@@ -4,6 +4,7 @@ Networks are replaced by a tiny fake that follows the model contract."""
 from __future__ import annotations
 
 import json
+from dataclasses import fields
 
 import cv2
 import numpy as np
@@ -19,6 +20,7 @@ from app.samples import discover
 from app.session import Pair, RunSettings, Session
 from app.sweep import sweep_stream
 from ivf.calibration import Calibration
+from ivf.degradation import Degradation
 from ivf.diagnostics import pair_warnings, vertical_offset
 from ivf.errors import UserError
 from ivf.geometry import colorize_error, make_cloud
@@ -95,9 +97,13 @@ def session(tmp_path, monkeypatch):
 
 
 def settings(**kw) -> RunSettings:
-    base = dict(models=("sgbm", "ivf"), factor=2.0, color="gray", iters=6, phase2_start=3, probe=(40, 20))
-    base.update(kw)
-    return RunSettings(**base)
+    """RunSettings with the degradation's fields given flat (factor=, color=, blur_sigma=, ...), as on the page."""
+    spec_fields = {f.name for f in fields(Degradation)}
+    base = dict(models=("sgbm", "ivf"), iters=6, phase2_start=3, probe=(40, 20))
+    spec = dict(factor=2.0, color="gray")
+    for k, v in kw.items():
+        (spec if k in spec_fields else base)[k] = v
+    return RunSettings(degradation=Degradation(**spec), **base)
 
 
 def entity_rows(path, entity, component):
@@ -241,7 +247,7 @@ def test_without_calibration_an_assumed_camera_is_announced(session):
 
 
 def test_real_asymmetric_input_is_used_as_given(session):
-    from ivf.degradation import Degradation, degrade
+    from ivf.degradation import degrade
 
     pair = tiny_pair()
     small = degrade(pair.right, Degradation(factor=2, color="gray"))
@@ -389,9 +395,11 @@ def test_bad_settings():
     with pytest.raises(UserError, match="at least one model"):
         RunSettings(models=())
     with pytest.raises(UserError, match="factor"):
-        RunSettings(factor=0.5)
+        settings(factor=0.5)
     with pytest.raises(UserError, match="JPEG"):
-        RunSettings(jpeg_quality=101)
+        settings(jpeg_quality=101)
+    with pytest.raises(UserError, match="Degradation"):
+        RunSettings(degradation="k=2")
     with pytest.raises(UserError, match="x, y"):
         parse_probe("12")
 
@@ -692,7 +700,7 @@ def test_kept_runs_hold_no_trace_and_the_cache_counts_shared_buffers_once(sessio
     kept = session.run(final.run_id).results["ivf"]
     assert kept.records == [] and kept.prediction.trace is None  # the trace lives in the cache only
     assert kept.prediction.volumes and kept.case_volumes  # what pixel clicks need is kept
-    cached = session.cache.get(session.cache_key(tiny_pair(), settings().degradation(), "ivf", settings()))
+    cached = session.cache.get(session.cache_key(tiny_pair(), settings().degradation, "ivf", settings()))
     assert cached.records and cached.prediction.trace and cached.case_volumes
     trace = nbytes(cached.records)  # the records and the Prediction's trace hold the same tensors
     assert trace > 0 and nbytes(cached.prediction.trace) == trace
