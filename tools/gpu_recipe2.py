@@ -19,6 +19,10 @@ less --reserve seconds each trainer gets SIGTERM: it finishes its step, saves an
 fp16 with a card (tools/ship_checkpoints.py) and packed for the trip back: one .pt a run and one .tar.gz
 (cards, scores, logs), within $OUT's limits (8 files of at most 16 MiB).
 
+With `--root` in a folder of the repo that git ignores (e.g. .gpu_runs, named in .git/info/exclude), a second
+call made while the machine is still warm finds the data and the runs' states there and resumes them where the
+first call stopped (AdamW's moments kept).
+
 Smoke test on a CPU (a ROOT whose corpus is already complete, two runs, a short deadline):
     OUT=/tmp/o .venv/bin/python tools/gpu_recipe2.py --root ROOT --device cpu --runs igev,mc --deadline 240 \
         --reserve 150
