@@ -204,3 +204,46 @@ def test_gpu_recipe2_take_puts_the_weights_cards_scores_and_logs_where_the_drive
     assert (tmp_path / "r" / "recipe2" / "igev_sym_small" / "synthval_plain_step010000.json").is_file()
     assert len(list((tmp_path / "r" / "recipe2" / "igev_small").glob("gpu_train_log_*.csv"))) == 1
     assert not (tmp_path / "m" / "mc_small.pt").exists()  # a run that did not come back is left as it is
+
+
+def test_the_photo_data_variant_reads_a_corpus_the_generator_cli_can_write(tmp_path):
+    import cv2
+    import numpy as np
+    import recipe_ablation as ra
+
+    from ivf.data.corpus import main as corpus_main
+
+    args = ra.VARIANTS["photo_data"][1]
+    assert "corpus:{root}/corpus_photos_235x304*4" in args[args.index("--data") + 1]
+    assert ra.EXTRA_CORPORA["corpus_photos_235x304"] is ra.PHOTO_CORPUS
+    assert args[:len(ra.RECIPE2)] == ra.RECIPE2 and args[args.index("--lr") + 1] == "4e-4"  # the long runs' recipe
+    small = list(ra.PHOTO_CORPUS)
+    for flag, value in (("--count", "2"), ("--height", "32"), ("--width", "48")):
+        small[small.index(flag) + 1] = value
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    cv2.imwrite(str(photos / "p.png"), np.random.default_rng(0).integers(0, 255, (80, 120, 3), dtype=np.uint8))
+    small = [str(photos) if a.startswith("/usr/share/") else a for a in small]  # the packages' folders, stood in
+    assert corpus_main(["--out", str(tmp_path / "photo"), "--max-disp", "24"] + small) == 0
+
+
+def test_the_data_switch_trial_branches_from_the_committed_milestone_when_the_long_run_has_no_state(
+        tmp_path, monkeypatch):
+    import data_switch_trial as dst
+
+    milestone = tmp_path / "igev_small.pt"
+    milestone.write_bytes(b"fp16 weights")
+    monkeypatch.setattr(dst, "checkpoint_step", lambda path: 8000)
+    trial = tmp_path / "switch" / "igev_small"
+    assert dst.branch(tmp_path / "recipe2" / "igev_small", trial, 8000, milestone) == milestone
+    assert trial.is_dir() and not any(trial.iterdir())  # empty: the trainer continues into it
+    assert dst.branch(tmp_path / "recipe2" / "igev_small", trial, 8000, milestone) == milestone  # still no state
+    save_training_state(trial, {"step": 8250})
+    assert dst.branch(tmp_path / "recipe2" / "igev_small", trial, 8000, milestone) is None  # it trains on its own
+    monkeypatch.setattr(dst, "checkpoint_step", lambda path: 6000)
+    try:
+        dst.branch(tmp_path / "recipe2" / "igev_small", tmp_path / "other", 8000, milestone)
+    except SystemExit as exc:
+        assert "milestone is not at 8000" in str(exc)
+    else:
+        raise AssertionError("a milestone at another step was taken")

@@ -3,6 +3,8 @@
     .venv/bin/python tools/data_switch_trial.py --root RUNS --run igev --at 6000 --steps 2000 --variant near_data
     .venv/bin/python tools/data_switch_trial.py --root RUNS --run igev --at 6000 --steps 2000 --variant near_data \
         --report
+    .venv/bin/python tools/data_switch_trial.py --root RUNS --run igev --at 8000 --variant photo_data   # after
+        bash tools/photo_packages.sh (the variant's corpus reads the photographs it installs)
 
 A recipe ablation (tools/recipe_ablation.py) trains every variant from scratch; a data change found by it could
 then only enter the five like-for-like runs of tools/train_recipe2.py by restarting them. This trial asks the
@@ -11,7 +13,9 @@ RUNS/switch/<variant>/<run>_small and trained --steps further on the variant's d
 recipe_ablation.VARIANTS, every other option the long run's own: same schedule, seed and recipe), while the long
 run itself goes on over the same steps on the unchanged data (its own driver). Both are then scored on the two
 held-out synthetic sets (plain and `--style real`; k = 1 and 4, grey, 8 iterations) and --report prints them
-side by side with the mean of the four EPE cells.
+side by side with the mean of the four EPE cells. On a machine where the long run holds no state at --at but its
+committed milestone is at --at (a new machine: the driver continues it from those fp16 weights, AdamW afresh),
+the branch continues from the same milestone the same way, so both arms start alike.
 
 Rule, fixed before any score is seen: the variant's data joins all five long runs from step --at if its mean of
 the four held-out EPE cells at step --at + --steps is lower than the long run's own. The real scenes in
@@ -27,8 +31,8 @@ import sys
 from pathlib import Path
 
 from recipe_ablation import EXTRA_CORPORA, VARIANTS, variant_data
-from train_recipe2 import MILESTONE, RUNS, recipe
-from train_small_models import RESULTS, current_step, train_round_robin
+from train_recipe2 import MILESTONE, MILESTONES, RUNS, milestone_file, recipe
+from train_small_models import RESULTS, checkpoint_step, current_step, train_round_robin
 
 from ivf.training.state import PREV_STATE_NAME, STATE_NAME, read_state_file
 
@@ -36,24 +40,31 @@ SCHEDULE = 30000  # the long runs' OneCycle length (tools/train_recipe2.py --ste
 CELLS = [("plain", 1), ("plain", 4), ("real", 1), ("real", 4)]
 
 
-def branch(long_run: Path, dest: Path, at: int) -> None:
+def branch(long_run: Path, dest: Path, at: int, milestone: Path | None = None) -> Path | None:
     """Copy the long run at step `at` to `dest` (once; a half-done copy is never taken for a run).
 
     The state at `at` is the long run's state.pt, or its state_prev.pt once the run has gone on one checkpoint
-    (--ckpt-every) past it, so the branch can be made while the unchanged arm already trains."""
+    (--ckpt-every) past it, so the branch can be made while the unchanged arm already trains. Without such a
+    state, a `milestone` checkpoint at step `at` is returned for the branch to continue from (`ivf train
+    --continue`) into an empty `dest`; None when the branch is a copy."""
     if dest.exists():
-        return
+        return milestone if milestone is not None and not any(dest.glob("state*.pt")) else None
     states = [long_run / name for name in (STATE_NAME, PREV_STATE_NAME)]
     found = [p for p in states if p.is_file() and int(read_state_file(p)["step"]) == at]
+    if not found and milestone is not None and milestone.is_file() and checkpoint_step(milestone) == at:
+        dest.mkdir(parents=True)
+        return milestone
     if not found:
-        raise SystemExit(f"{long_run} holds no training state at step {at} (it is at {current_step(long_run)}): "
-                         f"branch it at a step its state.pt or state_prev.pt holds")
+        raise SystemExit(f"{long_run} holds no training state at step {at} (it is at {current_step(long_run)}) "
+                         f"and its committed milestone is not at {at}: branch it at a step its state.pt, "
+                         f"state_prev.pt or milestone holds")
     tmp = dest.with_name(dest.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.parent.mkdir(parents=True, exist_ok=True)
     shutil.copytree(long_run, tmp, ignore=shutil.ignore_patterns("state*.pt", "model_step*.pt", "synthval_*.json"))
     shutil.copy2(found[0], tmp / STATE_NAME)  # (the CSV log is cut back to `at` when the branch resumes)
     tmp.rename(dest)
+    return None
 
 
 def epe_cells(run_folder: Path, model: str, step: int) -> list[float | None]:
@@ -111,12 +122,14 @@ def main() -> int:
             if folder in data and subprocess.run(gen + [str(args.root / folder)] + opts).returncode != 0:
                 return 1
         trial = args.root / "switch" / args.variant / f"{args.run}_small"
-        branch(args.root / "recipe2" / f"{args.run}_small", trial, args.at)
+        start = branch(args.root / "recipe2" / f"{args.run}_small", trial, args.at,
+                       MILESTONES / milestone_file(args.run))
         sets = {"plain": args.root / "synthval_235x304", "real": args.root / "synthreal_235x304"}
         base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads)]
         status = train_round_robin({args.run: trial}, args.at + args.steps, MILESTONE, base, sets, args.threads,
                                    run_args={args.run: RUNS[args.run] + ["--data", data]},
-                                   recipe_of=lambda _: recipe(SCHEDULE), keep=RESULTS / "switch" / args.variant)
+                                   recipe_of=lambda _: recipe(SCHEDULE), keep=RESULTS / "switch" / args.variant,
+                                   continue_from={args.run: start} if start is not None else None)
         if status != 0:
             return status
     print(report(args.run, args.variant, args.at, args.steps))

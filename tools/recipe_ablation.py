@@ -47,14 +47,23 @@ VARIANTS["recipe2_lr4e-4"] = ("recipe2 + peak lr 4e-4 (2x)", RECIPE2 + ["--lr", 
 VARIANTS["near_data"] = ("recipe2_lr4e-4 + half the data from near-surface scenes (--scene-range-min 0.25)",
                          RECIPE2 + ["--lr", "4e-4", "--data", "corpus:{root}/corpus_235x304,"
                                     "corpus:{root}/corpus_near_235x304*4"])
+# round 3 candidate (issue 14 item 3, a wider photo set): half the data from scenes textured also with the 60
+# photographs of Debian's wallpaper packages (PHOTO_CORPUS; `bash tools/photo_packages.sh` installs them)
+VARIANTS["photo_data"] = ("recipe2_lr4e-4 + half the data textured also with 60 more photographs (--photos)",
+                          RECIPE2 + ["--lr", "4e-4", "--data", "corpus:{root}/corpus_235x304,"
+                                     "corpus:{root}/corpus_photos_235x304*4"])
 DEFAULT_VARIANTS = "base,bn_train,sep_corr,lr4e-4,real_data"
 # the realistic corpus and held-out set (seeds apart from the plain corpus 0..19,999 and held-out 1,000,000..)
 REAL_CORPUS = ["--style", "real", "--count", "5000", "--height", "235", "--width", "304", "--first-seed", "100000"]
 # nearest surface at 192 * 2^U(-2, 0) = 48..192 px instead of 12..192 (seeds apart from every other corpus)
 NEAR_CORPUS = ["--scene-range-min", "0.25", "--count", "5000", "--height", "235", "--width", "304", "--first-seed",
                "300000"]
+# the plain generator, its photographs the bundled 16 and the folders tools/photo_packages.sh installs (seeds apart)
+PHOTO_CORPUS = ["--photos", "/usr/share/backgrounds/mate/nature", "--photos", "/usr/share/wallpapers", "--count",
+                "5000", "--height", "235", "--width", "304", "--first-seed", "400000"]
 # the extra corpora a variant's --data may read (RUNS/<folder>), each written only when a chosen variant reads it
-EXTRA_CORPORA = {"corpus_real_235x304": REAL_CORPUS, "corpus_near_235x304": NEAR_CORPUS}
+EXTRA_CORPORA = {"corpus_real_235x304": REAL_CORPUS, "corpus_near_235x304": NEAR_CORPUS,
+                 "corpus_photos_235x304": PHOTO_CORPUS}
 REAL_SYNTH = ["--style", "real", "--scenes", "--count", "48", "--height", "235", "--width", "304",
               "--first-seed", "2000000"]
 EVAL = ["--factors", "1,4", "--color", "gray", "--iters", "8"]

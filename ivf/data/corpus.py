@@ -1,7 +1,8 @@
 """The on-disk synthetic corpus: pairs pre-generated once so that training steps never wait for data.
 
 Layout of a corpus folder:
-  manifest.json      format, generator version, SyntheticConfig, first seed, count, shard size, shard list
+  manifest.json      format, generator version, SyntheticConfig, first seed, count, shard size, shard list,
+                     and the folder photographs used (`--photos`: name, size, SHA-1 of each)
   shard_00000.npz    uncompressed npz of `shard_size` pairs: left, right (n,H,W,3) uint8; disp (n,H,W) float16
                      (left-view px; float16 keeps 1/16 px below 128 px, 1/8 px above); occlusion (n,H,W) bool;
                      seeds (n,) int64. Pair j of shard i has seed first_seed + i·shard_size + j.
@@ -35,6 +36,7 @@ import numpy as np
 from ivf import io
 from ivf.data.realism import REAL, Realism
 from ivf.data.synthetic import GENERATOR_VERSION, SyntheticConfig, generate
+from ivf.data.textures import photo_records
 from ivf.errors import UserError
 from ivf.files import atomic_file
 
@@ -61,8 +63,8 @@ def write_corpus(out: str | Path, count: int, config: SyntheticConfig = Syntheti
     n_shards = (count + shard_size - 1) // shard_size
     manifest = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "generator_version": GENERATOR_VERSION,
-        "config": asdict(config), "first_seed": int(first_seed), "count": int(count),
-        "shard_size": int(shard_size),
+        "config": asdict(config), "photos": photo_records(config.photo_dirs), "first_seed": int(first_seed),
+        "count": int(count), "shard_size": int(shard_size),
         "shards": [{"file": shard_name(i), "first_seed": first_seed + i * shard_size,
                     "count": min(shard_size, count - i * shard_size)} for i in range(n_shards)],
         "complete": False,
@@ -104,7 +106,8 @@ def write_scenes(out: str | Path, count: int, config: SyntheticConfig = Syntheti
     if count < 1 or first_seed < 0:
         raise UserError("count must be >= 1 and the first seed >= 0")
     root = Path(out).expanduser()
-    record = {"generator_version": GENERATOR_VERSION, "config": asdict(config)}
+    record = {"generator_version": GENERATOR_VERSION, "config": asdict(config),
+              "photos": photo_records(config.photo_dirs)}
     old = root / "synthetic_scenes.json"
     if old.is_file() and changed_keys(_normalised(json.loads(old.read_text())), record, record):
         raise UserError(f"{root} holds synthetic scenes made with another generator version or config; "
@@ -170,10 +173,11 @@ def config_from_dict(data: dict) -> SyntheticConfig:
 
 
 def _normalised(record: dict) -> dict:
-    """`record` with its config completed to today's fields (so an older manifest compares equal)."""
+    """`record` with its config completed to today's fields (so an older manifest compares equal; one from
+    before `--photos` used no folder photographs)."""
     if "config" not in record:
         return record
-    return {**record, "config": json.loads(json.dumps(asdict(config_from_dict(record["config"]))))}
+    return {"photos": [], **record, "config": json.loads(json.dumps(asdict(config_from_dict(record["config"]))))}
 
 
 def _check_compatible(root: Path, manifest: dict) -> None:
@@ -183,7 +187,8 @@ def _check_compatible(root: Path, manifest: dict) -> None:
             raise UserError(f"{root} has shards but no {MANIFEST}: use an empty folder")
         return
     old = _normalised(read_manifest(root))
-    diff = changed_keys(old, manifest, ("generator_version", "config", "first_seed", "count", "shard_size"))
+    diff = changed_keys(old, manifest, ("generator_version", "config", "photos", "first_seed", "count",
+                                        "shard_size"))
     if diff:
         raise UserError(f"{root} holds a corpus made with different {', '.join(diff)}; resume with the same "
                         f"arguments or choose another --out")
@@ -285,12 +290,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scene-range-min", type=float, default=SyntheticConfig.scene_range_min, metavar="F",
                         help="each scene's nearest surface lies at max_disp * 2^U(log2 F, 0) (default 1/16): a "
                              "larger F gives more near surfaces (large disparities)")
+    parser.add_argument("--photos", action="append", default=[], metavar="DIR",
+                        help="a folder of photographs used as textures beside the bundled ones (repeatable; "
+                             "the manifest records each file's SHA-1)")
     parser.add_argument("--scenes", action="store_true",
                         help="write scene folders (shared layout) for `ivf eval` instead of training shards")
     args = parser.parse_args(argv)
     try:
         config = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp,
-                                 scene_range_min=args.scene_range_min,
+                                 scene_range_min=args.scene_range_min, photo_dirs=tuple(args.photos),
                                  realism=REAL if args.style == "real" else Realism())
         if args.scenes:
             folders = write_scenes(args.out, args.count, config, first_seed=args.first_seed)

@@ -35,6 +35,8 @@ class SyntheticConfig:
       so some scenes span a few pixels and others the full range.
     object_size: (min, max) object size as a fraction of min(height, width) (log-uniform).
     natural_texture_prob: share of textures cut from photographs (the rest are procedural).
+    photo_dirs: folders of more photographs beside the bundled ones (ivf.data.textures.folder_photos); the
+      same folders with the same files give the same pairs (a corpus manifest records the files' SHA-1).
     photometric: per-view differences (gain, gamma, blur, noise) on; their maxima follow.
     realism: what real pairs have and these scenes otherwise lack (ivf.data.realism; off by default,
       `realism.REAL` for `--style real`).
@@ -51,6 +53,7 @@ class SyntheticConfig:
     scene_range_min: float = 1.0 / 16.0
     object_size: tuple[float, float] = (0.1, 0.8)
     natural_texture_prob: float = 0.55
+    photo_dirs: tuple[str, ...] = ()
     photometric: bool = True
     max_gain: float = 0.04  # per-view gain in 1 ± max_gain (plus ± max_gain/3 per channel)
     max_gamma: float = 0.05  # per-view gamma in 1 ± max_gamma
@@ -69,6 +72,8 @@ class SyntheticConfig:
         for name in ("thin_prob", "curved_prob", "natural_texture_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise UserError(f"{name} must be a probability in [0, 1], got {getattr(self, name)}")
+        if isinstance(self.photo_dirs, str) or not all(isinstance(d, str) for d in self.photo_dirs):
+            raise UserError(f"photo_dirs must be a tuple of folder paths, got {self.photo_dirs!r}")
         if not 0.0 <= self.max_slope < 0.9:
             raise UserError(f"max_slope must be in [0, 0.9), got {self.max_slope}")
         if not 0.0 < self.scene_range_min <= 1.0:
@@ -176,7 +181,9 @@ def _object(rng: np.random.Generator, config: SyntheticConfig, lo: float, hi: fl
 def _texture(rng: np.random.Generator, h: int, w: int, config: SyntheticConfig) -> np.ndarray:
     """A surface texture: textureless or repetitive as `config.realism` asks, else photo or procedural."""
     special = realism.scene_texture(rng, h, w, config.realism)
-    return special if special is not None else textures.sample_texture(rng, h, w, config.natural_texture_prob)
+    if special is not None:
+        return special
+    return textures.sample_texture(rng, h, w, config.natural_texture_prob, config.photo_dirs)
 
 
 def _fit_surface(surf: Surface, x0: int, y0: int, hb: int, wb: int, lo: float, hi: float,

@@ -7,15 +7,25 @@ Natural textures are crops of the photographs that scikit-image ships inside its
 `skimage.data.data_dir` directly: `skimage.data.<name>()` may try to download images that are not bundled,
 and nothing here may touch the network). Images that are themselves stereo data (the Middlebury motorcycle
 pair) or not photographs (logos, phantoms, synthetic charts) are left out.
+
+More photographs can come from folders (`SyntheticConfig.photo_dirs`, `python -m ivf.data.corpus --photos DIR`):
+a user's own, or photo packages of the system's registry (README "Training data"). `folder_photos` reads them
+in a fixed order (sorted relative paths), shrinks each to PHOTO_LONG_SIDE and drops byte-identical files and
+resized copies, so the same folders give the same textures on every machine; `photo_records` is the list a
+corpus manifest keeps (name, size, SHA-1) to tell whether two machines had the same photographs.
 """
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 from functools import lru_cache
+from pathlib import Path
 
 import cv2
 import numpy as np
+
+from ivf.errors import UserError
 
 # File names in skimage's bundled data directory. Grey photos are colourised at sampling time.
 NATURAL_IMAGE_FILES: tuple[str, ...] = (
@@ -38,6 +48,9 @@ NATURAL_IMAGE_FILES: tuple[str, ...] = (
 )
 
 PROCEDURAL_KINDS: tuple[str, ...] = ("perlin", "stripes", "checker", "blobs", "gradient")
+PHOTO_SUFFIXES: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff")
+PHOTO_LONG_SIDE = 1024  # folder photos are shrunk to this (memory: about 2 MB a photo in every worker)
+MIN_PHOTO_SIDE = 64
 
 
 @lru_cache(maxsize=1)
@@ -62,6 +75,69 @@ def natural_images() -> tuple[np.ndarray, ...]:
     return tuple(images)
 
 
+def photo_files(dirs: tuple[str, ...]) -> list[Path]:
+    """The image files under each folder of `dirs` (recursive), in a machine-independent order: folder by
+    folder as given, sorted by path relative to the folder. A missing folder or one without images is a
+    UserError."""
+    files: list[Path] = []
+    for d in dirs:
+        root = Path(d).expanduser()
+        if not root.is_dir():
+            raise UserError(f"photo folder {d} does not exist or is not a folder; give a folder of JPEG/PNG "
+                            f"photographs (README \"Training data\" names system packages that install some)")
+        found = sorted((p for p in root.rglob("*") if p.suffix.lower() in PHOTO_SUFFIXES and p.is_file()),
+                       key=lambda p: p.relative_to(root).as_posix())
+        if not found:
+            raise UserError(f"photo folder {d} holds no images ({', '.join(PHOTO_SUFFIXES)})")
+        files += found
+    return files
+
+
+def _thumb(img: np.ndarray) -> np.ndarray:
+    """A 16×16 grey thumbnail (float32) for spotting resized copies of one photograph."""
+    grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    return cv2.resize(grey, (16, 16), interpolation=cv2.INTER_AREA).astype(np.float32)
+
+
+@lru_cache(maxsize=4)
+def folder_photos(dirs: tuple[str, ...]) -> tuple[tuple[Path, str, np.ndarray], ...]:
+    """(file, SHA-1, H×W×3 uint8 RGB) of each distinct photograph under `dirs`, shrunk so that its long side is
+    at most PHOTO_LONG_SIDE (cached per process). Skipped: unreadable files, images under MIN_PHOTO_SIDE,
+    byte-identical files and resized copies (same aspect within 2 %, 16×16 thumbnails within 2 grey levels)."""
+    out: list[tuple[Path, str, np.ndarray]] = []
+    seen: set[str] = set()
+    thumbs: list[tuple[float, np.ndarray]] = []
+    for path in photo_files(dirs):
+        data = path.read_bytes()
+        sha = hashlib.sha1(data).hexdigest()
+        if sha in seen:
+            continue
+        seen.add(sha)
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)  # H,W,3 BGR uint8 or None
+        if img is None or min(img.shape[:2]) < MIN_PHOTO_SIDE:
+            continue
+        scale = PHOTO_LONG_SIDE / max(img.shape[:2])
+        if scale < 1.0:
+            img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        img = np.ascontiguousarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+        aspect, thumb = img.shape[1] / img.shape[0], _thumb(img)
+        if any(abs(a / aspect - 1.0) < 0.02 and float(np.abs(th - thumb).mean()) < 2.0 for a, th in thumbs):
+            continue
+        thumbs.append((aspect, thumb))
+        out.append((path, sha, img))
+    return tuple(out)
+
+
+def photo_records(dirs: tuple[str, ...]) -> list[dict]:
+    """What a corpus manifest keeps of the folder photographs it used: relative name, size as used, SHA-1."""
+    records = []
+    for path, sha, img in folder_photos(tuple(dirs)):
+        root = next(Path(d).expanduser() for d in dirs if Path(d).expanduser() in path.parents)
+        records.append({"name": path.relative_to(root).as_posix(), "size": [img.shape[1], img.shape[0]],
+                        "sha1": sha})
+    return records
+
+
 def natural_image_names() -> list[str]:
     """Names of the bundled photographs that `natural_images` actually loads here."""
     try:
@@ -71,13 +147,17 @@ def natural_image_names() -> list[str]:
     return [n for n in NATURAL_IMAGE_FILES if os.path.isfile(os.path.join(data_dir, n))]
 
 
-def sample_texture(rng: np.random.Generator, h: int, w: int, natural_prob: float = 0.55) -> np.ndarray:
+def sample_texture(rng: np.random.Generator, h: int, w: int, natural_prob: float = 0.55,
+                   photo_dirs: tuple[str, ...] = ()) -> np.ndarray:
     """A random texture: a photograph crop with probability `natural_prob`, else a procedural pattern.
 
+    The photographs are the bundled ones and those under `photo_dirs` (folder_photos), drawn uniformly.
     Returns h×w×3 float32 in 0..255. A faint multiplicative shading is added so that even flat
     patterns carry some low-frequency variation.
     """
     photos = natural_images()
+    if photo_dirs:
+        photos = photos + tuple(img for _, _, img in folder_photos(tuple(photo_dirs)))
     if photos and rng.random() < natural_prob:
         tex = natural_crop(rng, h, w, photos[int(rng.integers(len(photos)))])
     else:
