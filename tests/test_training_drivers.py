@@ -11,18 +11,34 @@ import train_small_models as tsm  # noqa: E402
 from ivf.training.state import save_training_state  # noqa: E402
 
 
+class FakeProcess:
+    """A finished trainer: subprocess.Popen's poll / wait / send_signal."""
+
+    def __init__(self, code: int = 0):
+        self.code, self.signals = code, []
+
+    def poll(self):
+        return self.code
+
+    def wait(self):
+        return self.code
+
+    def send_signal(self, sig):
+        self.signals.append(sig)
+
+
 def fake_trainer(calls: list[list[str]]):
-    """subprocess.run stand-in: records the command and writes a training state at the step it stops at."""
-    def run(cmd, *args, **kwargs):
+    """subprocess.Popen stand-in: records the command and writes a training state at the step it stops at."""
+    def popen(cmd, *args, **kwargs):
         calls.append(cmd)
         save_training_state(Path(cmd[cmd.index("--out") + 1]), {"step": int(cmd[cmd.index("--stop-at") + 1])})
-        return subprocess.CompletedProcess(cmd, 0)
-    return run
+        return FakeProcess()
+    return popen
 
 
 def test_a_run_without_state_continues_from_its_checkpoint_and_the_others_catch_up(tmp_path, monkeypatch):
     calls: list[list[str]] = []
-    monkeypatch.setattr(tsm.subprocess, "run", fake_trainer(calls))
+    monkeypatch.setattr(tsm.subprocess, "Popen", fake_trainer(calls))
     monkeypatch.setattr(tsm, "checkpoint_step", lambda path: 2000)
     milestone = tmp_path / "ivf_small.pt"
     runs = {"ivf": tmp_path / "ivf_small", "igev": tmp_path / "igev_small"}
@@ -46,7 +62,7 @@ def test_a_state_behind_its_committed_milestone_is_set_aside_and_the_run_goes_on
     same.write_bytes(b"x")
     monkeypatch.setattr(tsm, "checkpoint_step", lambda path: 6000)
     calls: list[list[str]] = []
-    monkeypatch.setattr(tsm.subprocess, "run", fake_trainer(calls))
+    monkeypatch.setattr(tsm.subprocess, "Popen", fake_trainer(calls))
     status = tsm.train_round_robin({"ivf": run, "igev": level}, 8000, 2000, ["ivf", "train"],
                                    continue_from={"ivf": ahead, "igev": same}, recipe_of=lambda steps: [])
     assert status == 0
@@ -67,7 +83,7 @@ def test_a_run_stopped_between_log_rows_goes_on_to_its_next_milestone(tmp_path, 
     assert tsm.current_step(run) == 2007
     assert tsm.current_step(tmp_path / "missing") == 0
     calls: list[list[str]] = []
-    monkeypatch.setattr(tsm.subprocess, "run", fake_trainer(calls))
+    monkeypatch.setattr(tsm.subprocess, "Popen", fake_trainer(calls))
     assert tsm.train_round_robin({"mc": run}, 4000, 2000, ["ivf", "train"], recipe_of=lambda steps: []) == 0
     assert [c[c.index("--stop-at") + 1] for c in calls] == ["4000"]
 
@@ -247,3 +263,95 @@ def test_the_data_switch_trial_branches_from_the_committed_milestone_when_the_lo
         assert "milestone is not at 8000" in str(exc)
     else:
         raise AssertionError("a milestone at another step was taken")
+
+
+def test_wait_until_stops_a_trainer_at_the_deadline_by_sigterm_and_waits_for_it():
+    import time
+
+    code = "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(7)); time.sleep(60)"
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    time.sleep(0.5)  # let it install its handler, as the trainer does before its first step
+    t0 = time.time()
+    assert tsm.wait_until({"igev": proc}, t0 + 0.3) == {"igev": 7}  # its own exit code, after it handled SIGTERM
+    assert time.time() - t0 < 10
+
+
+def test_the_round_robin_stops_at_its_deadline_and_says_which_runs_moved(tmp_path, monkeypatch):
+    class Clock:  # time as the round robin sees it: each trainer call takes 100 s
+        now = 1000.0
+
+        def time(self):
+            return self.now
+
+        def sleep(self, s):
+            self.now += s
+
+        def strftime(self, fmt):
+            return "T"
+
+    clock, calls = Clock(), []
+
+    def popen(cmd, *a, **k):
+        calls.append(cmd)
+        clock.now += 100
+        save_training_state(Path(cmd[cmd.index("--out") + 1]), {"step": int(cmd[cmd.index("--stop-at") + 1])})
+        return FakeProcess()
+
+    monkeypatch.setattr(tsm, "time", clock)
+    monkeypatch.setattr(tsm.subprocess, "Popen", popen)
+    runs = {"ivf": tmp_path / "ivf_small", "igev": tmp_path / "igev_small"}
+    moved: list[str] = []
+    status = tsm.train_round_robin(runs, 8000, 2000, ["ivf", "train"], recipe_of=lambda steps: [],
+                                   stop_at=1150.0, moved=moved)
+    assert status == tsm.STOPPED and len(calls) == 2 and moved == ["ivf", "igev"]  # the second crossed it
+    calls.clear()
+    assert tsm.train_round_robin(runs, 8000, 2000, ["ivf", "train"], recipe_of=lambda steps: [],
+                                 stop_at=1150.0) == tsm.STOPPED and calls == []  # past it: nothing starts
+
+
+def test_train_recipe2_stop_by_keeps_the_latest_weights_of_the_runs_it_trained(tmp_path, monkeypatch):
+    import datetime
+
+    import train_recipe2 as tr2
+
+    assert tr2.deadline("14:45", datetime.datetime(2026, 12, 17, 12, 0)) == \
+        datetime.datetime(2026, 12, 17, 14, 45).timestamp()
+    assert tr2.deadline("11:00", datetime.datetime(2026, 12, 17, 12, 0)) == \
+        datetime.datetime(2026, 12, 18, 11, 0).timestamp()  # already past today: tomorrow's
+    try:
+        tr2.deadline("2pm")
+    except SystemExit as exc:
+        assert "HH:MM" in str(exc)
+    else:
+        raise AssertionError("a bad --stop-by was taken")
+
+    def round_robin(runs, steps, *a, moved=None, stop_at=None, **kw):
+        assert stop_at is not None
+        moved += ["mc+a"]
+        return tr2.STOPPED
+
+    kept: list = []
+    keep_latest = tr2.keep_latest
+    monkeypatch.setattr(tr2.subprocess, "run", lambda cmd, *a, **k: subprocess.CompletedProcess(cmd, 0))
+    monkeypatch.setattr(tr2, "train_round_robin", round_robin)
+    monkeypatch.setattr(tr2, "keep_latest", lambda runs, root, dest: kept.append((runs, root, dest)))
+    monkeypatch.setattr(tr2, "evaluate_milestones", lambda *a, **k: kept.append("evaluated"))
+    monkeypatch.setattr(sys, "argv", ["train_recipe2.py", "--root", str(tmp_path), "--stop-by", "23:59",
+                                      "--continue-from", str(tmp_path / "ms")])
+    assert tr2.main() == 0
+    assert kept == [(["mc+a"], tmp_path, tmp_path / "ms")]  # kept, and no evaluation past the deadline
+
+    # keep_latest ships a run only when its latest weights are ahead of its milestone file
+    shipped: list = []
+    monkeypatch.setattr(tr2.subprocess, "run", lambda cmd, *a, **k: shipped.append(cmd))
+    monkeypatch.setattr(tr2, "checkpoint_step", lambda p: 4190 if p.name == "model.pt" else
+                        (4000 if "mca" in p.name else 8000))
+    for run in ("mc+a", "igev"):
+        (tmp_path / "recipe2" / f"{run}_small").mkdir(parents=True)
+        (tmp_path / "recipe2" / f"{run}_small" / "model.pt").write_bytes(b"w")
+    (tmp_path / "ms").mkdir()
+    for name in ("mca_small.pt", "igev_small.pt"):
+        (tmp_path / "ms" / name).write_bytes(b"w")
+    keep_latest(["mc+a", "igev"], tmp_path, tmp_path / "ms")
+    assert len(shipped) == 1 and shipped[0][shipped[0].index("--run") + 1] == \
+        f"mc+a={tmp_path / 'recipe2' / 'mc+a_small'}"

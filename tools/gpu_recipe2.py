@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import tarfile
@@ -42,8 +41,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from recipe_ablation import REAL_SYNTH
-from train_recipe2 import DATA_PHASES, MILESTONES, RUNS, milestone_file, recipe
-from train_small_models import CORPUS, RESULTS, SYNTH, checkpoint_step, evaluate_milestones
+from train_recipe2 import DATA_PHASES, MILESTONES, RUNS, milestone_file, recipe, ship_command
+from train_small_models import CORPUS, RESULTS, SYNTH, checkpoint_step, evaluate_milestones, wait_until
 
 TOOLS = Path(__file__).resolve().parent
 LOGS = "logs"  # in the pack: LOGS/<run>_train_log.csv, LOGS/<run>.log
@@ -90,24 +89,17 @@ def train_until(cmds: dict[str, list[str]], logs: Path, stop_at: float) -> dict[
         with (logs / f"{run}.log").open("w") as log:
             procs[run] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
         print(f"[gpu_recipe2] {run}: started ({' '.join(cmd[cmd.index('--model'):][:2])})", flush=True)
-    while time.time() < stop_at and any(p.poll() is None for p in procs.values()):
-        time.sleep(5)
-    for p in procs.values():
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)  # the trainer only: its loader workers end with it
-    return {run: p.wait() for run, p in procs.items()}
+    return wait_until(procs, stop_at)
 
 
 def pack(root: Path, runs: list[str], out: Path, stage: Path, logs: Path) -> None:
     """fp16 weights + card of each run (ship_checkpoints), scores and logs -> OUT/<packed_name> + OUT/pack.tar.gz."""
     for run in runs:
-        rundir, model = root / "recipe2" / f"{run}_small", RUNS[run][1]
+        rundir = root / "recipe2" / f"{run}_small"
         if not (rundir / "model.pt").is_file():
             print(f"[gpu_recipe2] {run}: no model.pt, nothing to bring back", flush=True)
             continue
-        dest = stage / "milestones" / Path(milestone_file(run)).parent
-        subprocess.run([sys.executable, str(TOOLS / "ship_checkpoints.py"), "--root", str(root / "recipe2"),
-                        "--models", model, "--run", f"{model}={rundir}", "--dest", str(dest)], check=True)
+        subprocess.run(ship_command(run, root, stage / "milestones"), check=True)
         shutil.move(str(stage / "milestones" / milestone_file(run)), out / packed_name(run))
         if (rundir / "train_log.csv").is_file():
             shutil.copy(rundir / "train_log.csv", logs / f"{run}_train_log.csv")

@@ -1,6 +1,7 @@
 """The like-for-like small models by the issue-14 recipe, round-robin and resumable (issue 14, deliverables 3-4).
 
     .venv/bin/python tools/train_recipe2.py --root RUNS [--steps 30000] [--chunk 2000] [--models ...] [--until STEP]
+        [--stop-by HH:MM]
 
 Five runs, one recipe, the same data in the same order: `ivf`, `igev`, `mc`, `mc+a` (MC-Stereo trained on its
 own inputs I_L', I_R up) and `igev_sym` (IGEV trained without the right-view degradation: the paper's
@@ -21,16 +22,30 @@ Every milestone is evaluated between chunks on both held-out synthetic sets (pla
 `--style real`) into RUN/synthval_<set>_stepNNNNNN.json, its summary copied to
 docs/results/recipe2/<run>_small/ (commit it): the learning curve, and the only input for choosing a
 checkpoint. The real scenes are measured once, at the end, for the report.
+
+`--stop-by HH:MM` (this machine's local time, within 24 hours) is a session's end: the trainer then running is
+stopped by SIGTERM and saves at its step, and the latest weights of every run the driver trained are copied as
+their milestone files (fp16 + card, tools/ship_checkpoints.py without --step; only the 2,000-step milestones are
+scored), ready to commit, so a lost machine loses nothing past them.
 """
 from __future__ import annotations
 
 import argparse
+import datetime
 import subprocess
 import sys
 from pathlib import Path
 
 from recipe_ablation import EXTRA_CORPORA, REAL_SYNTH
-from train_small_models import CORPUS, RESULTS, SYNTH, evaluate_milestones, train_round_robin
+from train_small_models import (
+    CORPUS,
+    RESULTS,
+    STOPPED,
+    SYNTH,
+    checkpoint_step,
+    evaluate_milestones,
+    train_round_robin,
+)
 
 from ivf.models import checkpoint_stem
 
@@ -50,7 +65,8 @@ RUNS = {
 # (mean held-out EPE at 8,000: 4.18 px against 3.84 unchanged), so the plain corpus stays.
 DATA_PHASES: list[tuple[int, str]] = [(0, "corpus:{root}/corpus_235x304")]
 
-MILESTONES = Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / "milestones"
+TOOLS = Path(__file__).resolve().parent
+MILESTONES = TOOLS.parent / "assets" / "checkpoints" / "milestones"
 
 
 def milestone_file(run: str) -> str:
@@ -58,6 +74,36 @@ def milestone_file(run: str) -> str:
     a folder of the run's name when the run is a variant of its model (igev_sym/igev_small.pt)."""
     model = RUNS[run][1]
     return ("" if run == model else f"{run}/") + f"{checkpoint_stem(model)}_small.pt"
+
+
+def ship_command(run: str, root: Path, dest: Path = MILESTONES) -> list[str]:
+    """tools/ship_checkpoints.py copying the run's latest weights (fp16 + card) to dest/milestone_file(run)."""
+    model = RUNS[run][1]
+    return [sys.executable, str(TOOLS / "ship_checkpoints.py"), "--root", str(root / "recipe2"), "--models", model,
+            "--run", f"{model}={root / 'recipe2' / f'{run}_small'}",
+            "--dest", str(dest / Path(milestone_file(run)).parent)]
+
+
+def deadline(hhmm: str, now: datetime.datetime | None = None) -> float:
+    """time.time() of the next HH:MM (local time) after `now`."""
+    try:
+        at = datetime.datetime.strptime(hhmm, "%H:%M").time()
+    except ValueError:
+        raise SystemExit(f"--stop-by: {hhmm!r} is not a time HH:MM (e.g. 14:45)") from None
+    now = now or datetime.datetime.now()
+    when = datetime.datetime.combine(now.date(), at)
+    return (when if when > now else when + datetime.timedelta(days=1)).timestamp()
+
+
+def keep_latest(runs: list[str], root: Path, dest: Path = MILESTONES) -> None:
+    """Copy each run's latest weights over its milestone file where they are ahead of it (a session's end)."""
+    for run in runs:
+        latest, kept = root / "recipe2" / f"{run}_small" / "model.pt", dest / milestone_file(run)
+        if not latest.is_file() or (kept.is_file() and checkpoint_step(latest) <= checkpoint_step(kept)):
+            continue
+        subprocess.run(ship_command(run, root, dest), check=True)
+        print(f"[train_recipe2] {run}: latest weights (step {checkpoint_step(latest)}) kept as {kept}; commit them",
+              flush=True)
 
 
 def recipe(steps: int) -> list[str]:
@@ -74,6 +120,8 @@ def main() -> int:
     ap.add_argument("--until", type=int, default=None, metavar="STEP",
                     help="stop when the chosen runs reach STEP (their schedule stays --steps long)")
     ap.add_argument("--chunk", type=int, default=MILESTONE, help="steps a run advances before the next one's turn")
+    ap.add_argument("--stop-by", default=None, metavar="HH:MM",
+                    help="stop the trainer at this local time and keep every trained run's latest weights")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--models", default=",".join(RUNS), help=f"comma-separated of {', '.join(RUNS)}")
     ap.add_argument("--continue-from", default=str(MILESTONES), metavar="DIR",
@@ -97,6 +145,8 @@ def main() -> int:
     runs = {n: args.root / "recipe2" / f"{n}_small" for n in names}
     kept = {n: Path(args.continue_from) / milestone_file(n) for n in names} if args.continue_from else {}
     stop = min(args.until or args.steps, args.steps)
+    stop_at = deadline(args.stop_by) if args.stop_by else None
+    moved: list[str] = []
     status = 0
     for i, (start, data) in enumerate(phases):  # each phase takes every run to the next phase's start
         end = min(stop, phases[i + 1][0]) if i + 1 < len(phases) else stop
@@ -106,7 +156,10 @@ def main() -> int:
                                    run_args={n: RUNS[n] + ["--data", data] for n in names},
                                    recipe_of=lambda _: recipe(args.steps),
                                    continue_from={n: p for n, p in kept.items() if p.is_file()},
-                                   keep=RESULTS / "recipe2")
+                                   keep=RESULTS / "recipe2", stop_at=stop_at, moved=moved)
+    if status == STOPPED:  # the session's end: keep what moved, then stop (no evaluation past the deadline)
+        keep_latest(moved, args.root, Path(args.continue_from) if args.continue_from else MILESTONES)
+        return 0
     for n in names:  # catch up on milestones a stopped driver missed
         evaluate_milestones(RUNS[n][1], runs[n], sets, args.threads, RESULTS / "recipe2")
     return status
