@@ -75,11 +75,11 @@ def natural_images() -> tuple[np.ndarray, ...]:
     return tuple(images)
 
 
-def photo_files(dirs: tuple[str, ...]) -> list[Path]:
-    """The image files under each folder of `dirs` (recursive), in a machine-independent order: folder by
-    folder as given, sorted by path relative to the folder. A missing folder or one without images is a
-    UserError."""
-    files: list[Path] = []
+def photo_files(dirs: tuple[str, ...]) -> list[tuple[Path, Path]]:
+    """(folder, file) of the image files under each folder of `dirs` (recursive), in a machine-independent
+    order: folder by folder as given, sorted by path relative to the folder. A missing folder or one without
+    images is a UserError."""
+    files: list[tuple[Path, Path]] = []
     for d in dirs:
         root = Path(d).expanduser()
         if not root.is_dir():
@@ -89,7 +89,7 @@ def photo_files(dirs: tuple[str, ...]) -> list[Path]:
                        key=lambda p: p.relative_to(root).as_posix())
         if not found:
             raise UserError(f"photo folder {d} holds no images ({', '.join(PHOTO_SUFFIXES)})")
-        files += found
+        files += [(root, f) for f in found]
     return files
 
 
@@ -101,13 +101,14 @@ def _thumb(img: np.ndarray) -> np.ndarray:
 
 @lru_cache(maxsize=4)
 def folder_photos(dirs: tuple[str, ...]) -> tuple[tuple[Path, str, np.ndarray], ...]:
-    """(file, SHA-1, H×W×3 uint8 RGB) of each distinct photograph under `dirs`, shrunk so that its long side is
+    """(file relative to its folder, SHA-1, H×W×3 uint8 RGB) of each distinct photograph under `dirs`, shrunk so
+    that its long side is
     at most PHOTO_LONG_SIDE (cached per process). Skipped: unreadable files, images under MIN_PHOTO_SIDE,
     byte-identical files and resized copies (same aspect within 2 %, 16×16 thumbnails within 2 grey levels)."""
     out: list[tuple[Path, str, np.ndarray]] = []
     seen: set[str] = set()
     thumbs: list[tuple[float, np.ndarray]] = []
-    for path in photo_files(dirs):
+    for root, path in photo_files(dirs):
         data = path.read_bytes()
         sha = hashlib.sha1(data).hexdigest()
         if sha in seen:
@@ -124,18 +125,20 @@ def folder_photos(dirs: tuple[str, ...]) -> tuple[tuple[Path, str, np.ndarray], 
         if any(abs(a / aspect - 1.0) < 0.02 and float(np.abs(th - thumb).mean()) < 2.0 for a, th in thumbs):
             continue
         thumbs.append((aspect, thumb))
-        out.append((path, sha, img))
+        out.append((path.relative_to(root), sha, img))
     return tuple(out)
 
 
 def photo_records(dirs: tuple[str, ...]) -> list[dict]:
     """What a corpus manifest keeps of the folder photographs it used: relative name, size as used, SHA-1."""
-    records = []
-    for path, sha, img in folder_photos(tuple(dirs)):
-        root = next(Path(d).expanduser() for d in dirs if Path(d).expanduser() in path.parents)
-        records.append({"name": path.relative_to(root).as_posix(), "size": [img.shape[1], img.shape[0]],
-                        "sha1": sha})
-    return records
+    return [{"name": name.as_posix(), "size": [img.shape[1], img.shape[0]], "sha1": sha}
+            for name, sha, img in folder_photos(tuple(dirs))]
+
+
+@lru_cache(maxsize=4)
+def texture_photos(dirs: tuple[str, ...] = ()) -> tuple[np.ndarray, ...]:
+    """The photographs textures are cut from: the bundled ones, then those under `dirs` (cached per process)."""
+    return natural_images() + tuple(img for _, _, img in folder_photos(dirs))
 
 
 def natural_image_names() -> list[str]:
@@ -155,9 +158,7 @@ def sample_texture(rng: np.random.Generator, h: int, w: int, natural_prob: float
     Returns h×w×3 float32 in 0..255. A faint multiplicative shading is added so that even flat
     patterns carry some low-frequency variation.
     """
-    photos = natural_images()
-    if photo_dirs:
-        photos = photos + tuple(img for _, _, img in folder_photos(tuple(photo_dirs)))
+    photos = texture_photos(tuple(photo_dirs))
     if photos and rng.random() < natural_prob:
         tex = natural_crop(rng, h, w, photos[int(rng.integers(len(photos)))])
     else:
