@@ -12,16 +12,11 @@ missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
 done
-if [ ${#missing[@]} -gt 0 ]; then
-  if ! command -v apt-get >/dev/null 2>&1; then
-    echo "error: ${missing[*]} missing and no apt-get here: install them, or pass your own --photos folders" >&2
-    exit 1
-  fi
-  sudo=""
-  [ "$(id -u)" -ne 0 ] && command -v sudo >/dev/null 2>&1 && sudo="sudo"
-  echo "installing ${missing[*]} (photographs for synthetic textures, about 140 MB)" >&2
-  $sudo apt-get update -qq >&2
-  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >&2
+source "$(dirname "$0")/apt_install.sh"
+if [ ${#missing[@]} -gt 0 ] && ! apt_install "photographs for synthetic textures, about 140 MB" "${missing[@]}"; then
+  echo "error: could not install ${missing[*]} (apt-get missing or failed): install them, or pass your own" \
+    "--photos folders" >&2
+  exit 1
 fi
 for f in "${folders[@]}"; do printf -- '--photos %s ' "$f"; done
 echo

@@ -7,12 +7,10 @@ for lib in libusb-1.0.so.0:libusb-1.0-0 libgomp.so.1:libgomp1; do
   ldconfig -p 2>/dev/null | grep -q "${lib%%:*}" || missing+=("${lib##*:}")
 done
 [ ${#missing[@]} -eq 0 ] && exit 0
+source "$(dirname "$0")/apt_install.sh"
 if ! command -v apt-get >/dev/null 2>&1; then
   echo "warning: missing ${missing[*]} (no apt-get here): install them with your package manager for open3d" >&2
   exit 0
 fi
-sudo=""
-[ "$(id -u)" -ne 0 ] && command -v sudo >/dev/null 2>&1 && sudo="sudo"
-echo "installing ${missing[*]} (needed by open3d)" >&2
-$sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}" \
+apt_install "needed by open3d" "${missing[@]}" \
   || echo "warning: could not install ${missing[*]}; open3d-based features may fail" >&2
