@@ -72,22 +72,19 @@ def main() -> int:
     import ivf.models
     from ivf.evaluation.evaluate import model_iters
     from ivf.images import image_tensor
-    from ivf.metrics import valid_mask
+    from ivf.metrics import epe
 
     torch.set_num_threads(args.threads)
     models = {m: ivf.models.load(m, checkpoint=ckpts.get(m), quiet=True).eval() for m in names}
     rows = []
     for scene, k, right in held_out_pairs(ap, args):
-        valid = valid_mask(scene.disp)
-        gt = scene.disp[valid]
         row = {"scene": scene.name, "k": k}
         for m, model in models.items():
             with torch.inference_mode():
                 pred = model(image_tensor(scene.left, "cpu"), image_tensor(right, "cpu"),
                              iters=model_iters(model, None), trace=True)
             d0 = init_disparity(pred, scene.disp.shape)
-            final = np.nan_to_num(pred.disparity[0, 0].numpy(), nan=0.0)
-            row[m] = {"init": float(np.abs(d0[valid] - gt).mean()), "final": float(np.abs(final[valid] - gt).mean())}
+            row[m] = {"init": epe(d0, scene.disp), "final": epe(pred.disparity[0, 0].numpy(), scene.disp)}
         rows.append(row)
         print(f"{scene.name} k={k:g}: " + "  ".join(f"{m} init {row[m]['init']:.2f} final {row[m]['final']:.2f}"
                                                     for m in names), flush=True)
