@@ -38,15 +38,18 @@ def init_loss(init: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> torch
 
 
 def model_loss(model_name: str, pred: Prediction, gt: torch.Tensor, valid: torch.Tensor | None = None,
-               max_disp: float = 192, gamma: float = 0.9) -> tuple[torch.Tensor, dict[str, float]]:
-    """Loss of `pred` for model `model_name` ("ivf", "igev", "mc", "mc+a") and detached metrics."""
+               max_disp: float = 192, gamma: float = 0.9, init_weight: float = 1.0
+               ) -> tuple[torch.Tensor, dict[str, float]]:
+    """Loss of `pred` for model `model_name` ("ivf", "igev", "mc", "mc+a") and detached metrics.
+
+    init_weight scales the smooth-L1 term on the initial disparity D^0 (ivf, igev; 1 is the papers' loss)."""
     mask = valid_mask(gt, valid, max_disp)
     if model_name == "igev":
-        loss = init_loss(pred.disp_init, gt, mask) + sequence_loss(pred.disp_cat_seq, gt, mask, gamma)
+        loss = init_weight * init_loss(pred.disp_init, gt, mask) + sequence_loss(pred.disp_cat_seq, gt, mask, gamma)
     elif model_name in ("mc", "mc+a"):
         loss = sequence_loss(pred.disp_cor_seq, gt, mask, gamma)
     elif model_name == "ivf":
-        loss = (sequence_loss(pred.disp_cor_seq, gt, mask, gamma) + init_loss(pred.disp_init, gt, mask)
+        loss = (sequence_loss(pred.disp_cor_seq, gt, mask, gamma) + init_weight * init_loss(pred.disp_init, gt, mask)
                 + sequence_loss(pred.disp_cat_seq, gt, mask, gamma))
     else:
         raise ValueError(f"no loss for model {model_name!r}")

@@ -158,6 +158,29 @@ def test_train_recipe2_switches_every_run_s_data_at_the_same_step_and_until_stop
     assert tr2.main() == 0 and [c["steps"] for c in calls] == [4000]  # the switch not reached: one phase
 
 
+def test_an_option_switch_trains_the_branch_on_the_long_run_s_own_data_with_the_option_added(tmp_path, monkeypatch):
+    import data_switch_trial as dst
+
+    save_training_state(tmp_path / "recipe2" / "ivf_small", {"step": 8606})
+    calls: list[dict] = []
+    monkeypatch.setattr(dst, "DATA_PHASES", [(0, "corpus:{root}/a"), (9000, "corpus:{root}/b")])
+    monkeypatch.setattr(dst.subprocess, "run", lambda cmd, *a, **k: calls.append({"gen": cmd}) or
+                        subprocess.CompletedProcess(cmd, 0))
+    monkeypatch.setattr(dst, "train_round_robin", lambda runs, steps, chunk, base, sets, threads, **kw:
+                        calls.append({"runs": runs, "steps": steps, **kw}) or 0)
+    monkeypatch.setattr(sys, "argv", ["data_switch_trial.py", "--root", str(tmp_path), "--run", "ivf", "--at", "8606",
+                                      "--steps", "1394", "--variant", "init_weight2"])
+    assert dst.main() == 0
+    (call,) = calls  # no corpus to write: the data is the long run's own
+    trial = tmp_path / "switch" / "init_weight2" / "ivf_small"
+    assert call["runs"] == {"ivf": trial} and call["steps"] == 10000 and tsm.current_step(trial) == 8606
+    own = call["run_args"]["ivf"]
+    assert own[:4] == ["--model", "ivf", "--set", "corr.backbone=convnext_atto"]  # the long run's own options
+    assert own[own.index("--data") + 1] == f"corpus:{tmp_path}/a"  # the phase the long run is in at 8,606
+    assert own[own.index("--init-weight") + 1] == "2"
+    assert "init_weight2" in dst.report("ivf", "init_weight2", 8606, 1394)
+
+
 def test_the_data_switch_trial_branches_from_state_prev_once_the_long_run_has_gone_on(tmp_path):
     import data_switch_trial as dst
 

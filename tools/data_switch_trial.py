@@ -17,9 +17,13 @@ side by side with the mean of the four EPE cells. On a machine where the long ru
 committed milestone is at --at (a new machine: the driver continues it from those fp16 weights, AdamW afresh),
 the branch continues from the same milestone the same way, so both arms start alike.
 
-Rule, fixed before any score is seen: the variant's data joins all five long runs from step --at if its mean of
-the four held-out EPE cells at step --at + --steps is lower than the long run's own. The real scenes in
-../shared/data/stereo are never read here.
+A switch may also change a training option instead of the data (OPTION_SWITCHES, e.g. the loss weights):
+
+    .venv/bin/python tools/data_switch_trial.py --root RUNS --run ivf --at 8606 --steps 1394 --variant init_weight2
+
+Rule, fixed before any score is seen: the variant joins the long runs from step --at (a data change all five, an
+option switch the runs it was tried on) if its mean of the four held-out EPE cells at step --at + --steps is lower
+than the long run's own. The real scenes in ../shared/data/stereo are never read here.
 """
 from __future__ import annotations
 
@@ -31,13 +35,19 @@ import sys
 from pathlib import Path
 
 from recipe_ablation import EXTRA_CORPORA, VARIANTS, variant_data
-from train_recipe2 import MILESTONE, MILESTONES, RUNS, milestone_file, recipe
+from train_recipe2 import DATA_PHASES, MILESTONE, MILESTONES, RUNS, milestone_file, recipe
 from train_small_models import RESULTS, checkpoint_step, current_step, train_round_robin
 
 from ivf.training.state import PREV_STATE_NAME, STATE_NAME, read_state_file
 
 SCHEDULE = 30000  # the long runs' OneCycle length (tools/train_recipe2.py --steps)
 CELLS = [("plain", 1), ("plain", 4), ("real", 1), ("real", 4)]
+# switches that change a training option, not the data: name -> (the change, options added to the long run's own).
+# init_weight2: ivf's loss is the cor sequence + the D^0 smooth-L1 + the cat sequence, so at 8 iterations (sequence
+# weights summing to 4.14 each) D^0 has 1/9.3 of it against 1/5.1 in igev's; weight 2 gives it igev's share.
+OPTION_SWITCHES: dict[str, tuple[str, list[str]]] = {
+    "init_weight2": ("D^0 loss weighted 2x (igev's share of the loss)", ["--init-weight", "2"]),
+}
 
 
 def branch(long_run: Path, dest: Path, at: int, milestone: Path | None = None) -> Path | None:
@@ -86,7 +96,7 @@ def report(run: str, variant: str, at: int, steps: int) -> str:
     model = RUNS[run][1]
     long_scores = RESULTS / "recipe2" / f"{run}_small"
     trial_scores = RESULTS / "switch" / variant / f"{run}_small"
-    head = ["run", "data", "step"] + [f"{s} k={k}" for s, k in CELLS] + ["mean"]
+    head = ["run", "change", "step"] + [f"{s} k={k}" for s, k in CELLS] + ["mean"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     rows = [("long run", "unchanged", long_scores, at), ("long run", "unchanged", long_scores, at + steps),
             ("trial", variant, trial_scores, at + steps)]
@@ -104,30 +114,36 @@ def main() -> int:
     ap.add_argument("--run", default="igev", help=f"the long run to branch, one of {', '.join(RUNS)}")
     ap.add_argument("--at", type=int, required=True, help="the step the long run stands at (a milestone)")
     ap.add_argument("--steps", type=int, default=MILESTONE, help="steps to train the branch on")
-    ap.add_argument("--variant", default="near_data", help="a recipe_ablation variant that changes --data")
+    ap.add_argument("--variant", default="near_data",
+                    help="a recipe_ablation variant that changes --data, or one of " + ", ".join(OPTION_SWITCHES))
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--report", action="store_true", help="only print the comparison so far")
     args = ap.parse_args()
     if args.run not in RUNS:
         ap.error(f"--run: choose from {', '.join(RUNS)}")
-    if args.variant not in VARIANTS:
-        ap.error(f"--variant: choose from {', '.join(VARIANTS)}")
+    if args.variant not in VARIANTS and args.variant not in OPTION_SWITCHES:
+        ap.error(f"--variant: choose from {', '.join(list(VARIANTS) + list(OPTION_SWITCHES))}")
     if not args.report:
-        data = variant_data(args.variant)
-        if data is None:
-            ap.error(f"variant {args.variant} changes no data (it has no --data): choose one that does")
-        data = data.replace("{root}", str(args.root))
-        gen = [sys.executable, "-m", "ivf.data.corpus", "--workers", str(args.threads), "--out"]
-        for folder, opts in EXTRA_CORPORA.items():
-            if folder in data and subprocess.run(gen + [str(args.root / folder)] + opts).returncode != 0:
-                return 1
+        if args.variant in OPTION_SWITCHES:  # on the data the long run reads at --at
+            data = [spec for start, spec in DATA_PHASES if start <= args.at][-1].replace("{root}", str(args.root))
+            change = ["--data", data] + OPTION_SWITCHES[args.variant][1]
+        else:
+            data = variant_data(args.variant)
+            if data is None:
+                ap.error(f"variant {args.variant} changes no data (it has no --data): choose one that does")
+            data = data.replace("{root}", str(args.root))
+            gen = [sys.executable, "-m", "ivf.data.corpus", "--workers", str(args.threads), "--out"]
+            for folder, opts in EXTRA_CORPORA.items():
+                if folder in data and subprocess.run(gen + [str(args.root / folder)] + opts).returncode != 0:
+                    return 1
+            change = ["--data", data]
         trial = args.root / "switch" / args.variant / f"{args.run}_small"
         start = branch(args.root / "recipe2" / f"{args.run}_small", trial, args.at,
                        MILESTONES / milestone_file(args.run))
         sets = {"plain": args.root / "synthval_235x304", "real": args.root / "synthreal_235x304"}
         base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads)]
         status = train_round_robin({args.run: trial}, args.at + args.steps, MILESTONE, base, sets, args.threads,
-                                   run_args={args.run: RUNS[args.run] + ["--data", data]},
+                                   run_args={args.run: RUNS[args.run] + change},
                                    recipe_of=lambda _: recipe(SCHEDULE), keep=RESULTS / "switch" / args.variant,
                                    continue_from={args.run: start} if start is not None else None)
         if status != 0:

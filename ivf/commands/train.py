@@ -37,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="refinement iterations in training (default: the network's train_iters, 8 small / 22 "
                              "full, which reach every cascade stage)")
     parser.add_argument("--lr", type=float, default=2e-4, help="peak learning rate of OneCycle (default 2e-4)")
+    parser.add_argument("--init-weight", type=float, default=1.0, metavar="W",
+                        help="weight of the smooth-L1 loss on the initial disparity D^0 of ivf and igev (default 1, "
+                             "the papers' loss)")
     parser.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"),
                         help="autocast dtype (default auto: bf16 on the CPU, fp16 + loss scaling on CUDA)")
     parser.add_argument("--ckpt-every", type=int, default=500, help="checkpoint every N steps (default 500)")
@@ -73,7 +76,8 @@ def config_from_args(args: argparse.Namespace):
 
     return TrainConfig(
         model=args.model, size=args.size, data=args.data, steps=args.steps, out=args.out, batch=args.batch,
-        crop=tuple(args.crop), iters=args.iters, lr=args.lr, precision=args.precision, ckpt_every=args.ckpt_every,
+        crop=tuple(args.crop), iters=args.iters, lr=args.lr, init_weight=args.init_weight, precision=args.precision,
+        ckpt_every=args.ckpt_every,
         keep_at=tuple(args.keep_at), resume=args.resume, init=args.init, workers=args.workers,
         continue_from=args.continue_from, threads=args.threads, seed=args.seed, log_every=args.log_every,
         device=args.device, progress=not args.no_progress, settings=tuple(args.settings), batchnorm=args.batchnorm,

@@ -48,7 +48,8 @@ def build_components(config: TrainConfig, device: torch.device, *, warm_start: b
     model = init_model(config, device, warm_start)
     augment = Augmentor(AugmentConfig(crop=config.crop, max_disp=config.max_disp, degrade=config.degrade_right))
     dataset = build_dataset(config.data, augment=augment, seed=config.seed, max_disp=config.max_disp)
-    loss_fn = functools.partial(ivf.losses.model_loss, max_disp=config.max_disp, gamma=config.gamma)
+    loss_fn = functools.partial(ivf.losses.model_loss, max_disp=config.max_disp, gamma=config.gamma,
+                                init_weight=config.init_weight)
     return Components(model=model, dataset=dataset, loss_fn=loss_fn, save_model=save_checkpoint)
 
 

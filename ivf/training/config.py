@@ -57,6 +57,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     max_disp: float = MAX_DISP
     gamma: float = 0.9
+    init_weight: float = 1.0  # weight of the smooth-L1 loss on D^0 (ivf, igev); 1 is the papers' loss
     precision: str = "auto"
     seed: int = 666
     ckpt_every: int = 500
@@ -101,7 +102,7 @@ class TrainConfig:
                 raise UserError(f"--{name.replace('_', '-')} must be a positive integer, got {value!r}")
         if len(self.crop) != 2 or any(not isinstance(c, int) or c < 32 or c % 32 for c in self.crop):
             raise UserError(f"--crop must be two multiples of 32 (height width), e.g. 192 256; got {self.crop}")
-        for name in ("lr", "grad_clip", "max_disp", "adam_eps"):
+        for name in ("lr", "grad_clip", "max_disp", "adam_eps", "init_weight"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise UserError(f"--{name.replace('_', '-')} must be a positive finite number, got {value!r}")
