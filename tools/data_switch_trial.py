@@ -45,6 +45,7 @@ CELLS = [("plain", 1), ("plain", 4), ("real", 1), ("real", 4)]
 # switches that change a training option, not the data: name -> (the change, options added to the long run's own).
 # init_weight2: ivf's loss is the cor sequence + the D^0 smooth-L1 + the cat sequence, so at 8 iterations (sequence
 # weights summing to 4.14 each) D^0 has 1/9.3 of it against 1/5.1 in igev's; weight 2 gives it igev's share.
+# Tried from ivf's 8,606 to 10,000 (2026-12-20): mean 4.15 px against 4.14 unchanged, so it did not join (README).
 OPTION_SWITCHES: dict[str, tuple[str, list[str]]] = {
     "init_weight2": ("D^0 loss weighted 2x (igev's share of the loss)", ["--init-weight", "2"]),
 }
