@@ -163,7 +163,8 @@ def test_an_option_switch_trains_the_branch_on_the_long_run_s_own_data_with_the_
 
     save_training_state(tmp_path / "recipe2" / "ivf_small", {"step": 8606})
     calls: list[dict] = []
-    monkeypatch.setattr(dst, "DATA_PHASES", [(0, "corpus:{root}/a"), (9000, "corpus:{root}/b")])
+    monkeypatch.setattr(sys.modules["train_recipe2"], "DATA_PHASES",
+                        [(0, "corpus:{root}/a"), (9000, "corpus:{root}/b")])
     monkeypatch.setattr(dst.subprocess, "run", lambda cmd, *a, **k: calls.append({"gen": cmd}) or
                         subprocess.CompletedProcess(cmd, 0))
     monkeypatch.setattr(dst, "train_round_robin", lambda runs, steps, chunk, base, sets, threads, **kw:
@@ -203,7 +204,8 @@ def test_gpu_recipe2_continues_each_run_from_its_milestone_with_the_recipe_uncha
         (tmp_path / f).write_bytes(b"x")
     monkeypatch.setattr(g, "MILESTONES", tmp_path)
     monkeypatch.setattr(g, "checkpoint_step", lambda path: 6000)
-    monkeypatch.setattr(g, "DATA_PHASES", [(0, "corpus:{root}/a"), (8000, "corpus:{root}/b")])
+    monkeypatch.setattr(sys.modules["train_recipe2"], "DATA_PHASES",
+                        [(0, "corpus:{root}/a"), (8000, "corpus:{root}/b")])
     cmd = g.train_command("mc", Path("R"), "cuda", 1, 2, 30000)
     opt = {k: cmd[i + 1] for i, k in enumerate(cmd[:-1]) if k.startswith("--")}
     assert opt["--continue"] == str(tmp_path / "mc_small.pt") and opt["--out"] == str(Path("R/recipe2/mc_small"))

@@ -35,7 +35,7 @@ import sys
 from pathlib import Path
 
 from recipe_ablation import EXTRA_CORPORA, VARIANTS, variant_data
-from train_recipe2 import DATA_PHASES, MILESTONE, MILESTONES, RUNS, milestone_file, recipe
+from train_recipe2 import MILESTONE, MILESTONES, RUNS, data_at, milestone_file, recipe
 from train_small_models import RESULTS, checkpoint_step, current_step, train_round_robin
 
 from ivf.training.state import PREV_STATE_NAME, STATE_NAME, read_state_file
@@ -126,8 +126,7 @@ def main() -> int:
         ap.error(f"--variant: choose from {', '.join(list(VARIANTS) + list(OPTION_SWITCHES))}")
     if not args.report:
         if args.variant in OPTION_SWITCHES:  # on the data the long run reads at --at
-            data = [spec for start, spec in DATA_PHASES if start <= args.at][-1].replace("{root}", str(args.root))
-            change = ["--data", data] + OPTION_SWITCHES[args.variant][1]
+            change = ["--data", data_at(args.at, args.root)[0]] + OPTION_SWITCHES[args.variant][1]
         else:
             data = variant_data(args.variant)
             if data is None:

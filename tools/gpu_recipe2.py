@@ -41,7 +41,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from recipe_ablation import REAL_SYNTH
-from train_recipe2 import DATA_PHASES, MILESTONES, RUNS, milestone_file, recipe, ship_command
+from train_recipe2 import MILESTONES, RUNS, data_at, milestone_file, recipe, ship_command
 from train_small_models import CORPUS, RESULTS, SYNTH, checkpoint_step, evaluate_milestones, wait_until
 
 TOOLS = Path(__file__).resolve().parent
@@ -51,16 +51,6 @@ LOGS = "logs"  # in the pack: LOGS/<run>_train_log.csv, LOGS/<run>.log
 def packed_name(run: str) -> str:
     """The run's weights file in $OUT: its milestone path with '/' as '-' (igev_sym-igev_small.pt)."""
     return milestone_file(run).replace("/", "-")
-
-
-def data_at(step: int, root: Path) -> tuple[str, int | None]:
-    """The --data spec of the phase of DATA_PHASES that `step` lies in, and the next phase's start (None)."""
-    spec, stop = DATA_PHASES[0][1], None
-    for i, (start, phase_spec) in enumerate(DATA_PHASES):
-        if start <= step:
-            spec = phase_spec
-            stop = DATA_PHASES[i + 1][0] if i + 1 < len(DATA_PHASES) else None
-    return spec.replace("{root}", str(root)), stop
 
 
 def train_command(run: str, root: Path, device: str, threads: int, workers: int, steps: int) -> list[str]:

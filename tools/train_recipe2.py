@@ -65,6 +65,16 @@ RUNS = {
 # (mean held-out EPE at 8,000: 4.18 px against 3.84 unchanged), so the plain corpus stays.
 DATA_PHASES: list[tuple[int, str]] = [(0, "corpus:{root}/corpus_235x304")]
 
+def data_at(step: int, root: Path) -> tuple[str, int | None]:
+    """The --data spec of the phase of DATA_PHASES that `step` lies in, and the next phase's start (None)."""
+    spec, stop = DATA_PHASES[0][1], None
+    for i, (start, phase_spec) in enumerate(DATA_PHASES):
+        if start <= step:
+            spec = phase_spec
+            stop = DATA_PHASES[i + 1][0] if i + 1 < len(DATA_PHASES) else None
+    return spec.replace("{root}", str(root)), stop
+
+
 TOOLS = Path(__file__).resolve().parent
 MILESTONES = TOOLS.parent / "assets" / "checkpoints" / "milestones"
 
