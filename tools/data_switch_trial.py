@@ -4,7 +4,8 @@
     .venv/bin/python tools/data_switch_trial.py --root RUNS --run igev --at 6000 --steps 2000 --variant near_data \
         --report
     .venv/bin/python tools/data_switch_trial.py --root RUNS --run igev --at 8000 --variant photo_data   # after
-        bash tools/photo_packages.sh (the variant's corpus reads the photographs it installs)
+        bash tools/photo_packages.sh (the variant's corpus reads the photographs it installs); tried 2026-12-21:
+        mean 3.65 px against 3.57 unchanged at 10,000, so it did not join (README "Where the errors lie")
 
 A recipe ablation (tools/recipe_ablation.py) trains every variant from scratch; a data change found by it could
 then only enter the five like-for-like runs of tools/train_recipe2.py by restarting them. This trial asks the
