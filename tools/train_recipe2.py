@@ -60,11 +60,12 @@ RUNS = {
     "igev_sym": ["--model", "igev", "--symmetric"],
 }
 # The runs' data by step ({root} = RUNS): from each start step on, every run reads that --data, so the five runs
-# switch at the same step and stay like for like. One phase so far: the data-switch trial (tools/data_switch_trial.py,
-# README "Where the errors lie") put half the samples on near-surface scenes from igev's step 6,000 and lost
-# (mean held-out EPE at 8,000: 4.18 px against 3.84 unchanged), and half on scenes textured also with 60 more
-# photographs from igev's 8,000 lost too (at 10,000: 3.65 against 3.57), so the plain corpus stays.
+# switch at the same step and stay like for like. One phase so far: both data-switch trials (tools/data_switch_trial.py,
+# README "Where the errors lie") lost against the unchanged run, half the samples on near-surface scenes from igev's
+# 6,000 (mean held-out EPE at 8,000: 4.18 px against 3.84) and half on scenes textured also with 60 more
+# photographs from igev's 8,000 (at 10,000: 3.65 against 3.57), so the plain corpus stays.
 DATA_PHASES: list[tuple[int, str]] = [(0, "corpus:{root}/corpus_235x304")]
+
 
 def data_at(step: int, root: Path) -> tuple[str, int | None]:
     """The --data spec of the phase of DATA_PHASES that `step` lies in, and the next phase's start (None)."""
