@@ -2,6 +2,7 @@
 
     .venv/bin/python tools/learning_curve.py [--results docs/results/recipe2] [--root RUNS]
         [--out tools/screenshots/learning_curve.png] [--reference plain=JSON --reference real=JSON]
+        [--gap ivf-igev]
 
 Reads every milestone evaluation the training driver kept (docs/results/recipe2/<run>_small/
 synthval_<set>_stepNNNNNN.json in the repo, tools/train_recipe2.py; with --root also RUNS/recipe2/<run>_small/)
@@ -9,7 +10,8 @@ and plots mean EPE at k = 1 and k = 4 (right view grey) per run, one panel per (
 same numbers as a markdown table. Only held-out synthetic scenes: the real ones are measured once, at the
 end, for the report. --reference SET=JSON adds the shipped `ivf_small` (an `ivf eval`
 JSON on that held-out set) as a flat line: the mark a new run has to pass (default: the committed
-docs/results/shipped_ref/synthval.json and synthreal.json, where present).
+docs/results/shipped_ref/synthval.json and synthreal.json, where present). --gap A-B also prints A's EPE minus
+B's at the steps both have scored (like for like: same data, order and step; positive = A behind).
 """
 from __future__ import annotations
 
@@ -50,6 +52,20 @@ def reference(specs: list[str], model: str = "ivf") -> dict[tuple[str, str], flo
     return out
 
 
+def gap(data: dict[tuple[str, str], dict[str, dict[int, float]]], a: str, b: str) -> list[str]:
+    """Markdown rows: EPE of run `a` minus run `b` per (set, k) at every step both have scored."""
+    steps = sorted({s for by_run in data.values() for s in set(by_run.get(a, {})) & set(by_run.get(b, {}))})
+    if not steps:
+        return []
+    rows = [f"{a} − {b}, mean EPE px at the same step (positive: {a} behind)", "",
+            "| set | k | " + " | ".join(f"{s:,}" for s in steps) + " |", "|---|---|" + "---|" * len(steps)]
+    for (set_name, k), by_run in sorted(data.items()):
+        pa, pb = by_run.get(a, {}), by_run.get(b, {})
+        cells = " | ".join(f"{pa[s] - pb[s]:+.2f}" if s in pa and s in pb else "–" for s in steps)
+        rows.append(f"| {set_name} | {k} | {cells} |")
+    return rows
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--results", type=Path, default=RESULTS / "recipe2", help="the committed milestone scores")
@@ -57,6 +73,8 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("tools/screenshots/learning_curve.png"))
     ap.add_argument("--reference", action="append", default=[], metavar="SET=JSON",
                     help="the shipped ivf_small's `ivf eval` JSON on held-out set SET (plain, real): a flat line")
+    ap.add_argument("--gap", default=None, metavar="A-B",
+                    help="also print run A's EPE minus run B's at the steps both scored, e.g. ivf-igev")
     args = ap.parse_args()
     from ivf.evaluation.plots import line_plot
 
@@ -77,6 +95,13 @@ def main() -> int:
         for r, pts in by_run.items():
             cells = " | ".join("–" if pts.get(s) is None else f"{pts[s]:.2f}" for s in steps)
             print(f"| {set_name} | {k} | {r} | {cells} |")
+    if args.gap:
+        a, sep, b = args.gap.partition("-")
+        runs = {r for by_run in data.values() for r in by_run}
+        if not sep or a not in runs or b not in runs:
+            print(f"--gap {args.gap!r}: give two scored runs as A-B, from {sorted(runs)}", file=sys.stderr)
+            return 2
+        print("\n".join(["", *(gap(data, a, b) or [f"{a} and {b} share no scored step"])]))
     line_plot(args.out, steps, panels, xlabel="training steps", title="held-out synthetic EPE (grey right view)")
     print(f"wrote {args.out}")
     return 0
