@@ -93,7 +93,9 @@ def _line_panel_cv2(x, ylabel, series, xlabel, title, hline, size=(640, 480)) ->
     for xv in x:  # x ticks
         u, v = to_px(xv, y_lo)
         cv2.line(img, (u, v), (u, v + 5), black, 1)
-        cv2.putText(img, f"{xv:g}", (u - 8, v + 20), font, 0.4, black, 1, cv2.LINE_AA)
+        text = f"{xv:g}"  # centred under its tick, kept inside the panel
+        tw = cv2.getTextSize(text, font, 0.4, 1)[0][0]
+        cv2.putText(img, text, (min(u - tw // 2, w - tw - 2), v + 20), font, 0.4, black, 1, cv2.LINE_AA)
     cv2.rectangle(img, (left, top), (w - right, h - bottom), black, 1)
     if hline is not None:
         _, v = to_px(x_lo, hline)
