@@ -163,3 +163,23 @@ def test_networks_are_built_with_fp32_depthwise_convolutions():
 
     model = load("ivf", size="small", random_weights=True, settings=("corr.backbone=convnext_atto",))
     assert any(type(m) is CPUDepthwiseConv2d for m in model.modules())
+
+
+def test_transposed_3d_conv_of_a_height_1_volume_leaves_cpu_autocast():
+    # oneDNN's bf16 ConvTranspose3d gives NaN weight gradients for such an input on CPUs with bf16 hardware; in fp32
+    # (the guard) the gradient is finite and equals the fp32 one exactly
+    from ivf.nn.blocks import BasicConv
+
+    torch.manual_seed(0)
+    up = BasicConv(12, 8, deconv=True, is_3d=True, bn=False, kernel_size=4, stride=2, padding=1)
+    x = torch.randn(1, 12, 6, 1, 3)  # B,C,D,H,W: the hourglass's coarsest volume of a 64-row crop
+    up(x).square().mean().backward()
+    ref = up.conv.weight.grad.clone()
+    up.zero_grad()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = up(x)
+    assert out.dtype == torch.float32
+    out.square().mean().backward()
+    torch.testing.assert_close(up.conv.weight.grad, ref)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert up(torch.randn(1, 12, 6, 2, 3)).dtype == torch.bfloat16  # larger volumes stay in bf16
