@@ -304,6 +304,36 @@ def test_separate_correlation_extractor_gets_gradients_and_shares_nothing_with_t
         p.numel() for p in fnet.values())
 
 
+def test_gru2_corr_adds_the_all_pairs_correlation_to_gru2_lookup(monkeypatch):
+    import ivf.models.ivf_astereo as ivf_module
+
+    seen = []
+
+    class Spy(ivf_module.GeometryLookup):
+        def __init__(self, gev, corr, radius, levels):
+            super().__init__(gev, corr, radius, levels)
+            seen.append(("corr", None if corr is None else tuple(corr.shape)))
+
+        def __call__(self, disp):
+            out = super().__call__(disp)
+            seen.append(("taps", out.shape[1]))
+            return out
+
+    monkeypatch.setattr(ivf_module, "GeometryLookup", Spy)
+    left, right, gt = pair()
+    for on in (False, True):
+        model = tiny("ivf", gru2_corr=on).train()
+        cfg = model.config
+        seen.clear()
+        loss, _ = model_loss("ivf", model(left, right, iters=2), gt)
+        loss.backward()
+        taps = cfg.gev_levels * (2 * cfg.gev_radius + 1) * (cfg.concat.groups + int(on))
+        assert seen[1:] == [("taps", taps), ("taps", taps)]
+        corr = seen[0][1]  # B,W2,h,w: every pixel against every right pixel of its row
+        assert (corr is not None) == on and (not on or (len(corr) == 4 and corr[1] == corr[3]))
+        assert all(p.grad is not None and p.grad.any() for p in model.update_block.encoder.parameters())
+
+
 @pytest.mark.parametrize("name", ["ivf", "igev", "mc", "mc+a"])
 def test_small_configs_run_at_their_training_iterations(name):
     # a checkpoint straight from `ivf train --size small` evaluates at 8, as the shipped ones do; full size

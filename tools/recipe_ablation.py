@@ -52,6 +52,10 @@ VARIANTS["near_data"] = ("recipe2_lr4e-4 + half the data from near-surface scene
 VARIANTS["photo_data"] = ("recipe2_lr4e-4 + half the data textured also with 60 more photographs (--photos)",
                           RECIPE2 + ["--lr", "4e-4", "--data", "corpus:{root}/corpus_235x304,"
                                      "corpus:{root}/corpus_photos_235x304*4"])
+# round 3 candidate (README "Where they stand": ivf behind the identically trained igev): GRU2 reads IGEV's combined
+# lookup, the GEV plus the all-pairs correlation of the concatenation features, instead of the GEV alone
+VARIANTS["gru2_corr"] = ("recipe2_lr4e-4 + GRU2 looks up the all-pairs correlation too, as IGEV (gru2_corr)",
+                         RECIPE2 + ["--lr", "4e-4", "--set", "gru2_corr=true"])
 DEFAULT_VARIANTS = "base,bn_train,sep_corr,lr4e-4,real_data"
 # the realistic corpus and held-out set (seeds apart from the plain corpus 0..19,999 and held-out 1,000,000..)
 REAL_CORPUS = ["--style", "real", "--count", "5000", "--height", "235", "--width", "304", "--first-seed", "100000"]

@@ -123,6 +123,9 @@ class IVFConfig(NetworkConfig):
     cascade: tuple[CascadeStage, ...] = DEFAULT_CASCADE
     gev_radius: int = 4
     gev_levels: int = 2
+    # GRU2's lookup: False = the GEV only (DESIGN §5.2 ◆: the correlation is GRU1's job); True = IGEV's combined
+    # lookup, the GEV plus the all-pairs correlation of the concatenation branch's features
+    gru2_corr: bool = False
     message_ch: int = 64
     phase2_start: int = 7  # 1-based iteration where GRU1's cost starts feeding GRU2
     fusion: int = 5

@@ -34,6 +34,7 @@ from ivf.nn.confidence import joint_confidence
 from ivf.nn.extractors import ContextHeads, MultiBasicEncoder
 from ivf.nn.lookup import GeometryLookup, PeakLookup
 from ivf.nn.upsampling import convex_upsample, soft_argmin
+from ivf.nn.volumes import all_pairs_correlation
 from ivf.prediction import Prediction
 
 
@@ -49,7 +50,7 @@ class IVFAStereo(StereoNetwork):
         self.cnet = MultiBasicEncoder(hidden, cfg.context_widths, downsample=cfg.downsample)
         self.cor_heads = ContextHeads([cfg.context_widths[2]] * len(hidden), hidden)
         build_concat_branch(self, cfg, cfg.concat)
-        gev_ch = cfg.gev_levels * (2 * cfg.gev_radius + 1) * cfg.concat.groups
+        gev_ch = cfg.gev_levels * (2 * cfg.gev_radius + 1) * (cfg.concat.groups + int(cfg.gru2_corr))
         build_gru2(self, cfg, gev_ch + cfg.message_ch)
         self.context_zqr_convs = build_zqr(cfg, hidden)
         build_init_upsampler(self, cfg, cfg.concat, self.desc.out_channels)
@@ -110,7 +111,9 @@ class IVFAStereo(StereoNetwork):
         net1, inp1 = context_states(self.cor_heads(trunk), self.cor_context_zqr_convs)
         context1 = net1[0]
         with full_precision(l):
-            gev_lookup = GeometryLookup(co.gev.float(), None, cfg.gev_radius, cfg.gev_levels)
+            corr = (all_pairs_correlation(co.match_left.float(), co.match_right.float())  # B,W2,h,w
+                    if cfg.gru2_corr else None)
+            gev_lookup = GeometryLookup(co.gev.float(), corr, cfg.gev_radius, cfg.gev_levels)
         peak_lookup = PeakLookup(vol, 2)
         peaks = initial_peaks(vol, cfg.cascade[0].peaks)
         disp_cat, prev_stage = init, 0
@@ -124,10 +127,10 @@ class IVFAStereo(StereoNetwork):
         for itr in range(iters):
             i = itr + 1
             send_cost, send_disp = self._sends(i)
-            # GRU2: concatenation-volume lookup around D_cat^{i-1} + GRU1's message (phase 2)
+            # GRU2: concatenation-volume lookup around D_cat^{i-1} (+ correlation: gru2_corr) + GRU1's message
             disp_cat = disp_cat.detach()
             with full_precision(l):
-                c_l = gev_lookup(disp_cat)  # B,G*L*(2r+1),h,w
+                c_l = gev_lookup(disp_cat)  # B,L*(2r+1)*(G+gru2_corr),h,w
             msg = self._message(prev_cost, prev_cand, prev_stage, disp_cat, send_cost)
             net2, mask2, delta = self.update_block(net2, inp2, torch.cat((c_l, msg.to(c_l.dtype)), 1), disp_cat)
             disp_cat = disp_cat + delta.float()  # D_cat^i
