@@ -41,7 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="weight of the smooth-L1 loss on the initial disparity D^0 of ivf and igev (default 1, "
                              "the papers' loss)")
     parser.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"),
-                        help="autocast dtype (default auto: bf16 on the CPU, fp16 + loss scaling on CUDA)")
+                        help="autocast dtype (default auto: bf16 on a CPU with bf16 hardware, fp32 on other CPUs, "
+                             "fp16 + loss scaling on CUDA)")
     parser.add_argument("--ckpt-every", type=int, default=500, help="checkpoint every N steps (default 500)")
     parser.add_argument("--keep-at", type=_steps_list, default=(), metavar="S1,S2",
                         help="also keep model_stepNNNNNN.pt at these steps, e.g. 10000,20000")
