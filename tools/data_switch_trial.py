@@ -21,6 +21,7 @@ the branch continues from the same milestone the same way, so both arms start al
 A switch may also change a training option instead of the data (OPTION_SWITCHES, e.g. the loss weights):
 
     .venv/bin/python tools/data_switch_trial.py --root RUNS --run ivf --at 8606 --steps 1394 --variant init_weight2
+    .venv/bin/python tools/data_switch_trial.py --root RUNS --run igev --at 18000 --steps 2000 --variant fp32  # on bf16
 
 Rule, fixed before any score is seen: the variant joins the long runs from step --at (a data change all five, an
 option switch the runs it was tried on) if its mean of the four held-out EPE cells at step --at + --steps is lower
@@ -49,6 +50,10 @@ CELLS = [("plain", 1), ("plain", 4), ("real", 1), ("real", 4)]
 # Tried from ivf's 8,606 to 10,000 (2026-12-20): mean 4.15 px against 4.14 unchanged, so it did not join (README).
 OPTION_SWITCHES: dict[str, tuple[str, list[str]]] = {
     "init_weight2": ("D^0 loss weighted 2x (igev's share of the loss)", ["--init-weight", "2"]),
+    # on a CPU with bf16 hardware, where `--precision auto` trains the long runs in bf16 (2026-12-21: their realistic
+    # cells got worse at three of four such milestones); elsewhere auto is fp32 already and the two arms are alike
+    "fp32": ("precision fp32 instead of auto's bf16 (the runs' precision from 2,000 to 14,000-18,000)",
+             ["--precision", "fp32"]),
 }
 
 
