@@ -52,7 +52,7 @@ OPTION_SWITCHES: dict[str, tuple[str, list[str]]] = {
     "init_weight2": ("D^0 loss weighted 2x (igev's share of the loss)", ["--init-weight", "2"]),
     # on a CPU with bf16 hardware, where `--precision auto` trains the long runs in bf16 (2026-12-21: their realistic
     # cells got worse at three of four such milestones); elsewhere auto is fp32 already and the two arms are alike
-    "fp32": ("precision fp32 instead of auto's bf16 (the runs' precision from 2,000 to 14,000-18,000)",
+    "fp32": ("precision fp32 instead of auto's bf16 (the runs' precision from step 2,000 to 12,000-18,000)",
              ["--precision", "fp32"]),
 }
 

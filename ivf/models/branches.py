@@ -20,7 +20,7 @@ from ivf.nn.extractors import ConvNeXtUNet, MobileNetUNet, stem
 from ivf.nn.lookup import PeakLookup
 from ivf.nn.update import MotionEncoder, MultiLevelUpdate
 from ivf.nn.upsampling import context_upsample, convex_upsample
-from ivf.nn.volumes import correlation_volume, groupwise_correlation_volume
+from ivf.nn.volumes import all_pairs_correlation, correlation_volume, groupwise_correlation_volume
 
 
 @contextmanager
@@ -209,6 +209,12 @@ def build_corr_branch(host: nn.Module, cfg: NetworkConfig, rc: CorrConfig, match
     else:
         host.fnet = ConvNeXtUNet(rc.backbone, rc.feat_ch, out_stride=cfg.stride)
     host.corr_shared = rc.backbone == SHARED
+
+
+def match_correlation(co: ConcatOutputs) -> torch.Tensor:
+    """IGEV's all-pairs correlation of the concatenation branch's matching descriptors, fp32: B,W2,h,w."""
+    with full_precision(co.match_left):
+        return all_pairs_correlation(co.match_left.float(), co.match_right.float())
 
 
 def corr_volume(host: nn.Module, cfg: NetworkConfig, left: torch.Tensor, right: torch.Tensor,

@@ -14,6 +14,7 @@ from ivf.models.branches import (
     concat_forward,
     context_states,
     full_precision,
+    match_correlation,
     upsample_gru2,
     upsample_init,
 )
@@ -22,7 +23,6 @@ from ivf.nn.confidence import joint_confidence
 from ivf.nn.extractors import MultiBasicEncoder
 from ivf.nn.lookup import GeometryLookup
 from ivf.nn.upsampling import soft_argmin
-from ivf.nn.volumes import all_pairs_correlation
 from ivf.prediction import Prediction
 
 
@@ -52,8 +52,7 @@ class IGEVStereo(StereoNetwork):
 
     def _volumes(self, l, r, ld):
         co = concat_forward(self, self.config, l, r)
-        with full_precision(l):
-            corr = all_pairs_correlation(co.match_left.float(), co.match_right.float())  # B,W2,h,w
+        corr = match_correlation(co)  # B,W2,h,w
         return {"cor": correlation_at_levels(corr, self.config.levels), "cat": co.init_logits}
 
     def _forward(self, l, r, ld, *, iters: int, rec: Recorder, trace: bool) -> Prediction:
@@ -61,8 +60,8 @@ class IGEVStereo(StereoNetwork):
         co = concat_forward(self, cfg, l, r)
         init = soft_argmin(co.init_logits)  # B,1,h,w (level units)
         net, inp = context_states(self.cnet(l), self.context_zqr_convs)
+        corr = match_correlation(co)  # B,W2,h,w
         with full_precision(l):
-            corr = all_pairs_correlation(co.match_left.float(), co.match_right.float())  # B,W2,h,w
             lookup = GeometryLookup(co.gev.float(), corr, cfg.corr_radius, cfg.corr_levels)
         disp = init
         seq = []

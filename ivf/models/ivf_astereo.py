@@ -25,6 +25,7 @@ from ivf.models.branches import (
     full_precision,
     gru1_step,
     initial_peaks,
+    match_correlation,
     stage_index,
     upsample_gru2,
     upsample_init,
@@ -34,7 +35,6 @@ from ivf.nn.confidence import joint_confidence
 from ivf.nn.extractors import ContextHeads, MultiBasicEncoder
 from ivf.nn.lookup import GeometryLookup, PeakLookup
 from ivf.nn.upsampling import convex_upsample, soft_argmin
-from ivf.nn.volumes import all_pairs_correlation
 from ivf.prediction import Prediction
 
 
@@ -110,9 +110,8 @@ class IVFAStereo(StereoNetwork):
         net2, inp2 = context_states(self.cnet.heads(trunk), self.context_zqr_convs)
         net1, inp1 = context_states(self.cor_heads(trunk), self.cor_context_zqr_convs)
         context1 = net1[0]
+        corr = match_correlation(co) if cfg.gru2_corr else None  # B,W2,h,w
         with full_precision(l):
-            corr = (all_pairs_correlation(co.match_left.float(), co.match_right.float())  # B,W2,h,w
-                    if cfg.gru2_corr else None)
             gev_lookup = GeometryLookup(co.gev.float(), corr, cfg.gev_radius, cfg.gev_levels)
         peak_lookup = PeakLookup(vol, 2)
         peaks = initial_peaks(vol, cfg.cascade[0].peaks)

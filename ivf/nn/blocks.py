@@ -6,18 +6,22 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 
+class CPUSafeConvTranspose3d(nn.ConvTranspose3d):
+    """A ConvTranspose3d that leaves CPU autocast for an input with a spatial size of 1 (the hourglass's coarsest
+    volume under small crops): there torch 2.14's oneDNN bf16 kernel, on a CPU with bf16 hardware (AVX512-BF16),
+    gives NaN weight gradients at batch 1 and hangs at batch 2. Such inputs are tiny; the rest stays bf16."""
+
+    def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:
+        if x.device.type == "cpu" and torch.is_autocast_enabled("cpu") and min(x.shape[2:]) == 1:
+            with torch.autocast("cpu", enabled=False):
+                return super().forward(x.float(), output_size)
+        return super().forward(x, output_size)
+
+
 def _conv(in_ch: int, out_ch: int, *, deconv: bool, is_3d: bool, **kw) -> nn.Module:
     if is_3d:
-        return (nn.ConvTranspose3d if deconv else nn.Conv3d)(in_ch, out_ch, bias=False, **kw)
+        return (CPUSafeConvTranspose3d if deconv else nn.Conv3d)(in_ch, out_ch, bias=False, **kw)
     return (nn.ConvTranspose2d if deconv else nn.Conv2d)(in_ch, out_ch, bias=False, **kw)
-
-
-def _fp32_on_cpu(conv: nn.Module, x: torch.Tensor) -> bool:
-    """Whether a 3D transposed conv must leave CPU autocast: with torch 2.14's oneDNN on a CPU with bf16 hardware
-    (AVX512-BF16), a bf16 ConvTranspose3d whose input has a spatial size of 1 (the hourglass's coarsest volume
-    under small crops) gives NaN weight gradients at batch 1 and hangs at batch 2. Such inputs are tiny."""
-    return (isinstance(conv, nn.ConvTranspose3d) and x.device.type == "cpu" and torch.is_autocast_enabled("cpu")
-            and min(x.shape[2:]) == 1)
 
 
 class BasicConv(nn.Module):
@@ -42,11 +46,7 @@ class BasicConv(nn.Module):
         self.norm_kind = norm
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if _fp32_on_cpu(self.conv, x):
-            with torch.autocast("cpu", enabled=False):
-                x = self.conv(x.float())
-        else:
-            x = self.conv(x)
+        x = self.conv(x)
         if self.use_norm:
             x = self.bn(x) if self.norm_kind == "bn" else self.IN(x)
         if self.relu:
