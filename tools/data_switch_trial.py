@@ -51,7 +51,8 @@ CELLS = [("plain", 1), ("plain", 4), ("real", 1), ("real", 4)]
 OPTION_SWITCHES: dict[str, tuple[str, list[str]]] = {
     "init_weight2": ("D^0 loss weighted 2x (igev's share of the loss)", ["--init-weight", "2"]),
     # on a CPU with bf16 hardware, where `--precision auto` trains the long runs in bf16 (2026-12-21: their realistic
-    # cells got worse at three of four such milestones); elsewhere auto is fp32 already and the two arms are alike
+    # cells got worse at three of four such milestones); elsewhere auto is fp32 already and the two arms are alike.
+    # Tried from igev's 18,000 to 20,000 (2026-12-21): mean 2.97 px against 2.92 in bf16, so it did not join (README)
     "fp32": ("precision fp32 instead of auto's bf16 (the runs' precision from step 2,000 to 12,000-18,000)",
              ["--precision", "fp32"]),
 }
