@@ -153,6 +153,15 @@ def test_line_plot_writes_a_png_with_either_backend(tmp_path, backend):
     assert image is not None and image.shape[0] > 100 and image.std() > 0
 
 
+def test_legend_goes_to_the_corner_with_fewest_points():
+    area, size = (0, 0, 200, 100), (50, 30)
+    assert plots.legend_corner(area, size, []) == (6, 6)  # nothing drawn: top-left
+    top_left_busy = [(10.0, 10.0), (20.0, 15.0)]
+    assert plots.legend_corner(area, size, top_left_busy) == (144, 6)  # top-right
+    everywhere_but_bottom_right = top_left_busy + [(180.0, 10.0), (10.0, 90.0)]
+    assert plots.legend_corner(area, size, everywhere_but_bottom_right) == (144, 64)
+
+
 def test_dd_panel_marks_invalid_pixels_grey():
     asym = np.array([[1.0, 2.0], [0.0, 4.0]], np.float32)
     degraded = np.array([[0.5, 3.0], [0.0, 1.0]], np.float32)

@@ -101,22 +101,46 @@ def _line_panel_cv2(x, ylabel, series, xlabel, title, hline, size=(640, 480)) ->
         _, v = to_px(x_lo, hline)
         for u in range(left, w - right, 12):
             cv2.line(img, (u, v), (min(u + 6, w - right), v), (128, 128, 128), 1)
-    for i, (label, ys) in enumerate(series.items()):
-        color = tuple(int(255 * c) for c in reversed(_COLORS_RGB[i % len(_COLORS_RGB)]))
+    colors = [tuple(int(255 * c) for c in reversed(_COLORS_RGB[i % len(_COLORS_RGB)])) for i in range(len(series))]
+    drawn = []  # every point and segment drawn, in pixels, for the legend to avoid
+    for color, ys in zip(colors, series.values()):
         points = [to_px(xv, yv) if yv is not None else None for xv, yv in zip(x, ys)]
         for a, b in zip(points, points[1:]):
             if a is not None and b is not None:
                 cv2.line(img, a, b, color, 2, cv2.LINE_AA)
+                drawn += [(a[0] + t * (b[0] - a[0]) / 8, a[1] + t * (b[1] - a[1]) / 8) for t in range(9)]
         for p in points:
             if p is not None:
                 cv2.circle(img, p, 4, color, -1, cv2.LINE_AA)
-        cv2.line(img, (left + 10, top + 15 + 18 * i), (left + 35, top + 15 + 18 * i), color, 2)
-        cv2.putText(img, label, (left + 42, top + 19 + 18 * i), font, 0.45, black, 1, cv2.LINE_AA)
+                drawn.append(p)
+    if series:
+        lw = 52 + max(cv2.getTextSize(str(label), font, 0.45, 1)[0][0] for label in series)
+        lx, ly = legend_corner((left, top, w - right, h - bottom), (lw, 18 * len(series) + 8), drawn)
+        cv2.rectangle(img, (lx, ly), (lx + lw, ly + 18 * len(series) + 8), (255, 255, 255), -1)
+        cv2.rectangle(img, (lx, ly), (lx + lw, ly + 18 * len(series) + 8), grid, 1)
+        for i, (color, label) in enumerate(zip(colors, series)):
+            cv2.line(img, (lx + 10, ly + 13 + 18 * i), (lx + 35, ly + 13 + 18 * i), color, 2)
+            cv2.putText(img, str(label), (lx + 42, ly + 17 + 18 * i), font, 0.45, black, 1, cv2.LINE_AA)
     cv2.putText(img, xlabel, (w // 2 - 4 * len(xlabel), h - 15), font, 0.5, black, 1, cv2.LINE_AA)
     cv2.putText(img, ylabel, (5, 25), font, 0.5, black, 1, cv2.LINE_AA)
     if title:
         cv2.putText(img, title, (left + 150, 25), font, 0.5, black, 1, cv2.LINE_AA)
     return img
+
+
+def legend_corner(area: tuple[int, int, int, int], size: tuple[int, int],
+                  points: Sequence[tuple[float, float]], margin: int = 6) -> tuple[int, int]:
+    """Top-left pixel of a legend box of `size` (w, h) in the corner of `area` (x0, y0, x1, y1) that covers the
+    fewest of `points`; ties go to top-left, top-right, bottom-left, bottom-right in that order."""
+    (x0, y0, x1, y1), (bw, bh) = area, size
+    corners = [(x0 + margin, y0 + margin), (x1 - margin - bw, y0 + margin),
+               (x0 + margin, y1 - margin - bh), (x1 - margin - bw, y1 - margin - bh)]
+
+    def covered(corner: tuple[int, int]) -> int:
+        cx, cy = corner
+        return sum(cx - 4 <= px <= cx + bw + 4 and cy - 4 <= py <= cy + bh + 4 for px, py in points)
+
+    return min(corners, key=covered)  # min keeps the first of equal counts
 
 
 def colorize(values: np.ndarray, vmax: float | None = None, *, log: bool = True,
