@@ -115,9 +115,10 @@ def _line_panel_cv2(x, ylabel, series, xlabel, title, hline, size=(640, 480)) ->
                 drawn.append(p)
     if series:
         lw = 52 + max(cv2.getTextSize(str(label), font, 0.45, 1)[0][0] for label in series)
-        lx, ly = legend_corner((left, top, w - right, h - bottom), (lw, 18 * len(series) + 8), drawn)
-        cv2.rectangle(img, (lx, ly), (lx + lw, ly + 18 * len(series) + 8), (255, 255, 255), -1)
-        cv2.rectangle(img, (lx, ly), (lx + lw, ly + 18 * len(series) + 8), grid, 1)
+        lh = 18 * len(series) + 8  # one 18-px row per series
+        lx, ly = legend_corner((left, top, w - right, h - bottom), (lw, lh), drawn)
+        cv2.rectangle(img, (lx, ly), (lx + lw, ly + lh), (255, 255, 255), -1)
+        cv2.rectangle(img, (lx, ly), (lx + lw, ly + lh), grid, 1)
         for i, (color, label) in enumerate(zip(colors, series)):
             cv2.line(img, (lx + 10, ly + 13 + 18 * i), (lx + 35, ly + 13 + 18 * i), color, 2)
             cv2.putText(img, str(label), (lx + 42, ly + 17 + 18 * i), font, 0.45, black, 1, cv2.LINE_AA)
