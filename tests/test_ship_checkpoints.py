@@ -27,6 +27,14 @@ def test_a_milestone_card_of_a_symmetric_run():
     assert "| ivf | 3.00 / 20.0 |" in text
 
 
+def test_the_loss_row_says_where_it_comes_from():
+    rows = [{"loss": "1.0", "epe": "2.0"}, {"loss": "3.0", "epe": "4.0"}]
+    assert ship.loss_line(rows, {}) == ("| final training loss (mean of the last 2 log rows) | 2.000 "
+                                        "(training EPE 3.00 px) |")
+    assert ship.loss_line([], {"final_loss": 37.4351}).endswith("was not at hand) | 37.435 |")
+    assert "not recorded" in ship.loss_line([], {})
+
+
 def test_a_milestone_card_quotes_the_drivers_held_out_scores(tmp_path):
     import json
 

@@ -114,10 +114,21 @@ def precision_text(precision: str | None) -> str:
     return "fp32 (no autocast)" if precision == "fp32" else f"{precision} autocast"
 
 
+def loss_line(rows: list[dict], meta: dict) -> str:
+    """The card's training-loss row: the mean of the run's last log rows, or where its train_log.csv is not at
+    hand (a copy promoted from committed weights) the last step's loss the checkpoint itself records."""
+    if rows:
+        loss = sum(float(r["loss"]) for r in rows) / len(rows)
+        epe = sum(float(r["epe"]) for r in rows) / len(rows)
+        return (f"| final training loss (mean of the last {len(rows)} log rows) | {loss:.3f} "
+                f"(training EPE {epe:.2f} px) |")
+    last = meta.get("final_loss")
+    return ("| final training loss (last step; the run's train_log.csv was not at hand) | "
+            + ("not recorded" if last is None else f"{float(last):.3f}") + " |")
+
+
 def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: int,
          synth: list[dict] | None = None, root: Path = Path(RUNS), scores: dict | None = None) -> str:
-    loss = sum(float(r["loss"]) for r in rows) / max(len(rows), 1)
-    epe = sum(float(r["epe"]) for r in rows) / max(len(rows), 1)
     lines = [
         f"# `{name}_small` — model card", "",
         "**Not the paper's SceneFlow weights.** Trained from scratch on this project's synthetic "
@@ -140,7 +151,7 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
         f"| precision | {precision_text(meta.get('precision'))} |",
         f"| wall time | {float(meta.get('wall_s', 0)) / 3600:.2f} h |",
         f"| hardware | {meta.get('hardware')} |",
-        f"| final training loss (mean of the last {len(rows)} log rows) | {loss:.3f} (training EPE {epe:.2f} px) |",
+        loss_line(rows, meta),
         f"| seed | {meta.get('seed')} |",
         f"| inference iterations | {meta.get('iters')} by default (= training iterations; stored in the file's "
         "config), as in the tables below |",
