@@ -8,14 +8,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 
-from final_eval import RUNS, eval_command, merged_summary, table, unfinished, verdict  # noqa: E402
+from final_eval import RUNS, eval_command, merged_summary, table, unfinished, verdict, weights_file  # noqa: E402
 
 from ivf.cli import build_parser  # noqa: E402
 
 
 def fake_weights(folder: Path, steps: dict[str, int]) -> None:
-    for run, (_, file) in RUNS.items():
-        path = folder / file
+    for run in RUNS:
+        path = folder / weights_file(run)
         path.parent.mkdir(parents=True, exist_ok=True)
         torch.save({"meta": {"steps": steps.get(run, 30000)}}, path)
 

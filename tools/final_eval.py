@@ -9,9 +9,9 @@ It refuses to run unless every run's committed weights stand at --steps, the pre
 (so no milestone is chosen), and it refuses to run again once OUT holds a result (the real scenes are measured
 once, for the report). It runs the documented `ivf eval` twice, grey right view, k = 1, 2, 4, 6, 8, each model's
 own iterations: first ivf, igev, mc, mc+a and SGBM, then igev_sym as `igev` with its own weights. It writes both
-JSONs and prints three tables per k from them: mean EPE, median EPE (the mean over scenes of each scene's median)
-and bad-2. Then it prints the goal's verdict: ivf's mean EPE must be below SGBM's at every k, and its bad-2 below
-SGBM's at k >= 2.
+JSONs and prints three tables from them (rows: models, columns: k): mean EPE, median EPE (the mean over scenes
+of each scene's median) and bad-2. Then it prints the goal's verdict: ivf's mean EPE must be below SGBM's at every
+k, and its bad-2 below SGBM's at k >= 2.
 """
 from __future__ import annotations
 
@@ -22,10 +22,18 @@ import sys
 from pathlib import Path
 
 FACTORS = "1,2,4,6,8"
-# run name -> (model name for `ivf eval`, weights file under --weights)
-RUNS = {"ivf": ("ivf", "ivf_small.pt"), "igev": ("igev", "igev_small.pt"), "mc": ("mc", "mc_small.pt"),
-        "mc+a": ("mc+a", "mca_small.pt"), "igev_sym": ("igev", "igev_sym/igev_small.pt")}
+# run name -> (model name for `ivf eval`, its folder under --weights)
+RUNS = {"ivf": ("ivf", ""), "igev": ("igev", ""), "mc": ("mc", ""), "mc+a": ("mc+a", ""),
+        "igev_sym": ("igev", "igev_sym")}
 METRICS = (("epe", "mean EPE (px)"), ("median", "median EPE (px, mean over scenes)"), ("bad2", "bad-2 (%)"))
+
+
+def weights_file(run: str) -> Path:
+    """Where tools/ship_checkpoints.py puts a run's weights, relative to --weights."""
+    from ivf.models import checkpoint_stem
+
+    model, folder = RUNS[run]
+    return Path(folder) / f"{checkpoint_stem(model)}_small.pt"
 
 
 def weights_step(path: Path) -> int:
@@ -39,17 +47,18 @@ def weights_step(path: Path) -> int:
 
 def unfinished(weights: Path, steps: int) -> list[str]:
     """'run at N' for each run whose committed weights are not at `steps`."""
-    found = {run: weights_step(weights / file) for run, (_, file) in RUNS.items()}
+    found = {run: weights_step(weights / weights_file(run)) for run in RUNS}
     return [f"{run} at {n:,}" for run, n in found.items() if n != steps]
 
 
 def eval_command(data: str, runs: list[str], weights: Path, out: Path, threads: int) -> list[str]:
     """`ivf eval` for `runs` (which map to distinct model names) with their committed weights."""
     models = [RUNS[r][0] for r in runs]
-    cmd = ["ivf", "eval", "--data", data, "--models", ",".join(models + ["sgbm"] * ("ivf" in runs)),
+    with_sgbm = ["sgbm"] if "ivf" in runs else []  # SGBM once, beside ivf, for the goal's comparison
+    cmd = ["ivf", "eval", "--data", data, "--models", ",".join(models + with_sgbm),
            "--factors", FACTORS, "--color", "gray", "--threads", str(threads), "--no-progress", "--json", str(out)]
     for run, model in zip(runs, models):
-        cmd += ["--checkpoint", f"{model}={weights / RUNS[run][1]}"]
+        cmd += ["--checkpoint", f"{model}={weights / weights_file(run)}"]
     return cmd
 
 
