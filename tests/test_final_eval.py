@@ -8,6 +8,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 
+import final_eval  # noqa: E402
 from final_eval import RUNS, eval_command, merged_summary, table, unfinished, verdict, weights_file  # noqa: E402
 
 from ivf.cli import build_parser  # noqa: E402
@@ -66,3 +67,10 @@ def test_igev_sym_rows_are_renamed_and_tabled_beside_the_others(tmp_path):
     text = table(rows, "epe", "mean EPE").splitlines()
     assert text[2] == "| model | k=1 | k=2 | k=4 |"
     assert text[4:] == ["| igev | 2.00 | 3.00 | 4.00 |", "| igev_sym | 5.00 | 6.00 | 7.00 |"]
+
+
+def test_the_commands_are_kept_beside_the_results(tmp_path):
+    path, first = tmp_path / "commands.json", {"real_scenes.json": "ivf eval --data D"}
+    final_eval.record_commands(path, first)
+    final_eval.record_commands(path, {**first, "b.json": "ivf eval X"})
+    assert json.loads(path.read_text()) == {"real_scenes.json": "ivf eval --data D", "b.json": "ivf eval X"}

@@ -48,3 +48,13 @@ def test_a_milestone_card_quotes_the_drivers_held_out_scores(tmp_path):
             "batchnorm": "frozen"}
     text = ship.card("ivf", meta, [], [], 1_000_000, scores=scores)
     assert "at step 2,000" in text and "| 6.24 / 27.9 | 6.39 / 28.9 |" in text
+
+
+def test_a_shipped_card_quotes_the_command_that_made_its_real_scene_table():
+    meta = {"data": "synthetic", "steps": 30000, "schedule_steps": 30000, "iters": 8}
+    summary = [{"model": m, "factor": 1.0, "epe": e, "d1": 10.0} for m, e in (("ivf", 2.5), ("sgbm", 2.6))]
+    cmd = "ivf eval --data ../shared/data/stereo --models ivf,sgbm --json docs/results/final/real_scenes.json"
+    text = ship.card("ivf", meta, [], summary, 1_000_000, eval_cmd=cmd)
+    assert f"Command: `{cmd}`" in text and ship.EVAL_CMD not in text
+    assert "| ivf | 2.50 / 10.0 |" in text and "| sgbm | 2.60 / 10.0 |" in text
+    assert ship.EVAL_CMD in ship.card("ivf", meta, [], summary, 1_000_000)

@@ -9,9 +9,9 @@ It refuses to run unless every run's committed weights stand at --steps, the pre
 (so no milestone is chosen), and it refuses to run again once OUT holds a result (the real scenes are measured
 once, for the report). It runs the documented `ivf eval` twice, grey right view, k = 1, 2, 4, 6, 8, each model's
 own iterations: first ivf, igev, mc, mc+a and SGBM, then igev_sym as `igev` with its own weights. It writes both
-JSONs and prints three tables from them (rows: models, columns: k): mean EPE, median EPE (the mean over scenes
-of each scene's median) and bad-2. Then it prints the goal's verdict: ivf's mean EPE must be below SGBM's at every
-k, and its bad-2 below SGBM's at k >= 2.
+JSONs and the command behind each (commands.json), and prints three tables from them (rows: models, columns:
+k): mean EPE, median EPE (the mean over scenes of each scene's median) and bad-2. Then it prints the goal's
+verdict: ivf's mean EPE must be below SGBM's at every k, and its bad-2 below SGBM's at k >= 2.
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ FACTORS = "1,2,4,6,8"
 # run name -> (model name for `ivf eval`, its folder under --weights)
 RUNS = {"ivf": ("ivf", ""), "igev": ("igev", ""), "mc": ("mc", ""), "mc+a": ("mc+a", ""),
         "igev_sym": ("igev", "igev_sym")}
+COMMANDS = "commands.json"  # result file name -> the `ivf eval` command that wrote it
 METRICS = (("epe", "mean EPE (px)"), ("median", "median EPE (px, mean over scenes)"), ("bad2", "bad-2 (%)"))
 
 
@@ -60,6 +61,11 @@ def eval_command(data: str, runs: list[str], weights: Path, out: Path, threads: 
     for run, model in zip(runs, models):
         cmd += ["--checkpoint", f"{model}={weights / weights_file(run)}"]
     return cmd
+
+
+def record_commands(path: Path, commands: dict[str, str]) -> None:
+    """Keep the exact command behind each result JSON beside them (the model cards quote it)."""
+    path.write_text(json.dumps(commands, indent=1) + "\n")
 
 
 def merged_summary(main_json: Path, sym_json: Path) -> list[dict]:
@@ -108,20 +114,23 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
 
-    late = unfinished(args.weights, args.steps)
-    if late:
-        print(f"final_eval: not every run is at {args.steps:,}: {', '.join(late)}; train on "
-              "(tools/train_recipe2.py) and ship, then run this again", file=sys.stderr)
-        return 2
     main_json, sym_json = args.out / "real_scenes.json", args.out / "real_scenes_igev_sym.json"
     if main_json.exists() or sym_json.exists():
         print(f"final_eval: {args.out} already holds the measurement; the real scenes are measured once",
               file=sys.stderr)
         return 2
+    late = unfinished(args.weights, args.steps)
+    if late:
+        print(f"final_eval: not every run is at {args.steps:,}: {', '.join(late)}; train on "
+              "(tools/train_recipe2.py) and ship, then run this again", file=sys.stderr)
+        return 2
+    commands = {}
     for runs, out in ((["ivf", "igev", "mc", "mc+a"], main_json), (["igev_sym"], sym_json)):
         cmd = eval_command(args.data, runs, args.weights, out, args.threads)
         print("$ " + " ".join(cmd), flush=True)
         subprocess.run([sys.executable, "-m", "ivf.cli", *cmd[1:]], check=True)
+        commands[out.name] = " ".join(cmd)
+        record_commands(args.out / COMMANDS, commands)
     summary = merged_summary(main_json, sym_json)
     for key, title in METRICS:
         print("\n" + table(summary, key, title))

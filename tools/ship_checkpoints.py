@@ -128,7 +128,8 @@ def loss_line(rows: list[dict], meta: dict) -> str:
 
 
 def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: int,
-         synth: list[dict] | None = None, root: Path = Path(RUNS), scores: dict | None = None) -> str:
+         synth: list[dict] | None = None, root: Path = Path(RUNS), scores: dict | None = None,
+         eval_cmd: str = EVAL_CMD) -> str:
     lines = [
         f"# `{name}_small` — model card", "",
         "**Not the paper's SceneFlow weights.** Trained from scratch on this project's synthetic "
@@ -158,7 +159,7 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
         f"| code | commit {meta.get('commit')} |",
         "| stored | fp16 weights (loaded as fp32) |", "",
         "## EPE / D1 on ../shared/data/stereo (23 real and synthetic scenes, evaluation only)", "",
-        *([f"Right view downsampled by k (bilinear) and grey; mean over scenes. Command: `{EVAL_CMD}`", "",
+        *([f"Right view downsampled by k (bilinear) and grey; mean over scenes. Command: `{eval_cmd}`", "",
            *table(name, summary)] if summary else
           ["Not measured for this copy: it is a milestone of a run still training, and the real scenes are "
            "measured once, for the final report."]), "",
@@ -198,6 +199,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", type=Path, required=True)
     ap.add_argument("--eval", type=Path, default=None)
+    ap.add_argument("--eval-cmd", default=EVAL_CMD,
+                    help="the command that wrote --eval, quoted in the cards (e.g. from tools/final_eval.py's "
+                         "commands.json)")
     ap.add_argument("--synth-eval", type=Path, default=None, help="ivf eval JSON on the held-out synthetic scenes")
     ap.add_argument("--models", default="ivf,igev,mc")
     ap.add_argument("--run", action="append", default=[], metavar="MODEL=DIR",
@@ -236,7 +240,7 @@ def main() -> int:
                      if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
         (dest / f"{stem}_small.md").write_text(card(name, obj["meta"], last_rows(run / "train_log.csv", upto=args.step),
                                                     summary, params, synth, data_root,
-                                                    milestone_scores(run, args.step)))
+                                                    milestone_scores(run, args.step), args.eval_cmd))
         print(f"shipped {name}: step {obj['meta'].get('steps')} -> {dest / (stem + '_small.pt')}")
     return 0
 
