@@ -58,3 +58,36 @@ def test_a_shipped_card_quotes_the_command_that_made_its_real_scene_table():
     assert f"Command: `{cmd}`" in text and ship.EVAL_CMD not in text
     assert "| ivf | 2.50 / 10.0 |" in text and "| sgbm | 2.60 / 10.0 |" in text
     assert ship.EVAL_CMD in ship.card("ivf", meta, [], summary, 1_000_000)
+
+
+def test_promotion_ships_the_committed_bytes_and_fills_only_the_real_scene_section(tmp_path):
+    import json
+
+    import pytest
+
+    meta = {"data": "synthetic", "steps": 30000, "schedule_steps": 30000, "iters": 8}
+    src, dest = tmp_path / "milestones", tmp_path / "shipped"
+    src.mkdir()
+    scores = {"plain": [{"model": "mc+a", "factor": 1.0, "epe": 3.81, "d1": 15.0}]}
+    milestone_card = ship.card("mc+a", meta, [{"loss": "5.0", "epe": "4.0"}], [], 1_000_000, scores=scores)
+    (src / "mca_small.md").write_text(milestone_card)
+    (src / "mca_small.pt").write_bytes(b"fp16 weights")
+    runs = tmp_path / "a.json", tmp_path / "b.json"
+    runs[0].write_text(json.dumps({"summary": [{"model": "mc+a", "factor": 1.0, "color": "gray", "epe": 2.0,
+                                                "d1": 9.0}]}))
+    runs[1].write_text(json.dumps({"summary": [{"model": m, "factor": 1.0, "color": "gray", "epe": 7.0, "d1": 1.0}
+                                               for m in ("mc+a", "sgbm")]}))
+    summary = ship.merged_summary(list(runs))
+    assert [(r["model"], r["epe"]) for r in summary] == [("mc+a", 2.0), ("sgbm", 7.0)]  # the first file wins
+    out = ship.promote("mc+a", src, dest, summary, "ivf eval --json X")
+    assert out == dest / "mca_small.pt" and out.read_bytes() == b"fp16 weights"
+    text = (dest / "mca_small.md").read_text()
+    assert "Not measured for this copy" not in text and "Command: `ivf eval --json X`" in text
+    assert "| mc+a | 2.00 / 9.0 |" in text and "| sgbm | 7.00 / 1.0 |" in text
+    # everything outside the section as the milestone card wrote it (its loss row, its held-out scores)
+    assert text.replace("\n".join(ship.real_scene_lines("mc+a", summary, "ivf eval --json X")), "") == \
+        milestone_card.replace("\n".join(ship.real_scene_lines("mc+a", [], "")), "")
+    with pytest.raises(SystemExit, match="no rows for ivf"):
+        ship.promote("ivf", src, dest, summary, "cmd")
+    with pytest.raises(SystemExit, match="no .*igev_small.pt"):
+        ship.promote("igev", src, dest, [{"model": "igev", "factor": 1.0, "epe": 1.0, "d1": 1.0}], "cmd")

@@ -3,10 +3,14 @@
     .venv/bin/python tools/ship_checkpoints.py --root RUNS --eval out/eval_small.json \
         [--synth-eval out/eval_synthval.json] [--models ivf,igev,mc] [--run ivf=RUNS/ivf_small_long] \
         [--step 20000] [--dest assets/checkpoints/milestones]
+    .venv/bin/python tools/ship_checkpoints.py --promote assets/checkpoints/milestones --models ivf,igev,mc,mc+a \
+        --eval docs/results/final/real_scenes.json --eval-cmd "..."
 
 Each model's run is ROOT/<model>_small unless --run names another (e.g. ivf's longer run). The weights are the
 run's latest model.pt, or with --step N the milestone copy model_stepNNNNNN.pt that the trainer kept (the run
-may have trained on since; the card then quotes only the log rows up to step N).
+may have trained on since; the card then quotes only the log rows up to step N). With --promote DIR the weights
+are committed fp16 files (a run's state may be long gone): they are copied unchanged and their cards kept, with
+the real-scene section filled from --eval.
 
 The eval JSON is `ivf eval`'s output (DESIGN §7) for the shipped checkpoints on ../shared/data/stereo at
 k = 1, 2, 4, 8 with a grey right view; the card quotes its summary and the command that made it. The
@@ -158,11 +162,7 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
         "config), as in the tables below |",
         f"| code | commit {meta.get('commit')} |",
         "| stored | fp16 weights (loaded as fp32) |", "",
-        "## EPE / D1 on ../shared/data/stereo (23 real and synthetic scenes, evaluation only)", "",
-        *([f"Right view downsampled by k (bilinear) and grey; mean over scenes. Command: `{eval_cmd}`", "",
-           *table(name, summary)] if summary else
-          ["Not measured for this copy: it is a milestone of a run still training, and the real scenes are "
-           "measured once, for the final report."]), "",
+        *real_scene_lines(name, summary, eval_cmd),
     ]
     lines += milestone_lines(name, int(meta.get("steps") or 0), scores or {})
     if synth:
@@ -172,6 +172,62 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
                   "SGBM's automatic search range is W/4 = 80 px on these 304-px-wide pairs while their disparities "
                   "reach 192 px, so its row here is not a like-for-like comparison.", ""]
     return "\n".join(lines)
+
+
+REAL_SCENES = "## EPE / D1 on ../shared/data/stereo (23 real and synthetic scenes, evaluation only)"
+
+
+def real_scene_lines(name: str, summary: list[dict], eval_cmd: str) -> list[str]:
+    """The card's section on the real scenes: the table from `ivf eval`'s summary, or why there is none."""
+    body = ([f"Right view downsampled by k (bilinear) and grey; mean over scenes. Command: `{eval_cmd}`", "",
+             *table(name, summary)] if summary else
+            ["Not measured for this copy: it is a milestone of a run still training, and the real scenes are "
+             "measured once, for the final report."])
+    return [REAL_SCENES, "", *body, ""]
+
+
+def with_real_scenes(card_text: str, name: str, summary: list[dict], eval_cmd: str) -> str:
+    """A card written by `card` with its real-scene section replaced (the rest, e.g. the training-log rows of a
+    run whose state is gone, kept as written)."""
+    head, found, rest = card_text.partition(REAL_SCENES)
+    if not found:
+        raise SystemExit(f"ship_checkpoints: the card of {name} has no section '{REAL_SCENES}'")
+    _, nxt, tail = rest.partition("\n## ")
+    return head + "\n".join(real_scene_lines(name, summary, eval_cmd)) + (nxt + tail if nxt else "\n")
+
+
+def promote(name: str, src: Path, dest: Path, summary: list[dict], eval_cmd: str) -> Path:
+    """Ship the committed fp16 weights in `src` (a milestone folder) unchanged into `dest`, with their card's
+    real-scene section filled from `summary`: promotion once a run's state is gone and its end is committed."""
+    from ivf.files import atomic_file
+    from ivf.models import checkpoint_stem
+
+    stem = checkpoint_stem(name)
+    weights, card_md = src / f"{stem}_small.pt", src / f"{stem}_small.md"
+    if not any(r["model"] == name for r in summary):
+        raise SystemExit(f"ship_checkpoints: the --eval results have no rows for {name}")
+    for f in (weights, card_md):
+        if not f.exists():
+            raise SystemExit(f"ship_checkpoints: no {f} to promote (commit the run's milestone first)")
+    text = with_real_scenes(card_md.read_text(), name, summary, eval_cmd)
+    if src.resolve() != dest.resolve():
+        with atomic_file(dest / weights.name) as f:
+            f.write(weights.read_bytes())
+    with atomic_file(dest / card_md.name, "w") as f:
+        f.write(text)
+    return dest / weights.name
+
+
+def merged_summary(paths: list[Path]) -> list[dict]:
+    """The summaries of several `ivf eval` JSONs; where two have a (model, factor, colour) row, the first wins."""
+    out, seen = [], set()
+    for path in paths:
+        for r in json.loads(path.read_text())["summary"]:
+            key = (r["model"], r["factor"], r.get("color"))
+            if key not in seen:
+                seen.add(key)
+                out.append(r)
+    return out
 
 
 def table(name: str, summary: list[dict]) -> list[str]:
@@ -197,8 +253,10 @@ def cells(summary: list[dict], model: str, factors: list[float]) -> list[str]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--root", type=Path, required=True)
-    ap.add_argument("--eval", type=Path, default=None)
+    ap.add_argument("--root", type=Path, default=None)
+    ap.add_argument("--eval", type=Path, action="append", default=[],
+                    help="ivf eval JSON on ../shared/data/stereo (repeatable: where two have a row for a model "
+                         "and k, the first wins)")
     ap.add_argument("--eval-cmd", default=EVAL_CMD,
                     help="the command that wrote --eval, quoted in the cards (e.g. from tools/final_eval.py's "
                          "commands.json)")
@@ -211,15 +269,24 @@ def main() -> int:
                          "assets/checkpoints/milestones to keep a milestone of a long run without shipping it)")
     ap.add_argument("--step", type=int, default=None,
                     help="ship the milestone weights model_stepNNNNNN.pt kept at this step instead of model.pt")
+    ap.add_argument("--promote", type=Path, default=None, metavar="DIR",
+                    help="instead of a run in ROOT, ship the committed fp16 weights in DIR (e.g. "
+                         "assets/checkpoints/milestones) unchanged, their cards' real-scene section from --eval")
     args = ap.parse_args()
+    if args.root is None and args.promote is None:
+        ap.error("give --root RUNS (a run's state) or --promote DIR (committed weights)")
     runs = dict(r.split("=", 1) for r in args.run)
     from ivf.models import checkpoint_stem
     from ivf.models.checkpoint import atomic_torch_save
 
-    summary = json.loads(args.eval.read_text())["summary"] if args.eval else []
+    summary = merged_summary(args.eval)
     synth = json.loads(args.synth_eval.read_text())["summary"] if args.synth_eval else None
     dest = args.dest
     dest.mkdir(parents=True, exist_ok=True)
+    if args.promote is not None:
+        for name in args.models.split(","):
+            print(f"promoted {name} -> {promote(name, args.promote, dest, summary, args.eval_cmd)}")
+        return 0
     for name in args.models.split(","):
         run = Path(runs[name]) if name in runs else args.root / f"{name}_small"
         src = run / ("model.pt" if args.step is None else f"model_step{args.step:06d}.pt")
