@@ -36,8 +36,9 @@ PAGE_PATH = "/page/"
 
 # Default of the minimum-confidence slider, chosen on the 48 held-out synthetic scenes by a rule fixed first
 # (tools/confidence_threshold.py: the largest threshold that keeps >= 90 % of the pixels within 1 px): for
-# ivf_small at k = 1 and 4 grey, 0.30 keeps 96.0 % of them and drops 33.9 % of those off by more than 3 px
-# (the flying points at depth edges among them); 0.35 would keep only 43.7 %. The scale is the model's own
+# the shipped 30,000-step ivf_small at k = 1 and 4 grey, 0.30 keeps 97.6 % of them and drops 34.0 % of those off
+# by more than 3 px (the flying points at depth edges among them); 0.35 would keep only 51.7 % (the 20,000-step
+# weights shipped before gave the same default: 96.0 % / 33.9 %, 0.35 43.7 %). The scale is the model's own
 # (ivf.nn.confidence), so the slider moves in steps of 0.01.
 DEFAULT_MIN_CONFIDENCE = 0.3
 

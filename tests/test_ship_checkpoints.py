@@ -83,9 +83,11 @@ def test_promotion_ships_the_committed_bytes_and_fills_only_the_real_scene_secti
     assert out == dest / "mca_small.pt" and out.read_bytes() == b"fp16 weights"
     text = (dest / "mca_small.md").read_text()
     assert "Not measured for this copy" not in text and "Command: `ivf eval --json X`" in text
+    assert f"names in {src} are this file, byte for byte" in text
     assert "| mc+a | 2.00 / 9.0 |" in text and "| sgbm | 7.00 / 1.0 |" in text
     # everything outside the section as the milestone card wrote it (its loss row, its held-out scores)
-    assert text.replace("\n".join(ship.real_scene_lines("mc+a", summary, "ivf eval --json X")), "") == \
+    note = f"The weights it names in {src} are this file, byte for byte (promoted from there unchanged)."
+    assert text.replace("\n".join(ship.real_scene_lines("mc+a", summary, "ivf eval --json X", note)), "") == \
         milestone_card.replace("\n".join(ship.real_scene_lines("mc+a", [], "")), "")
     with pytest.raises(SystemExit, match="no rows for ivf"):
         ship.promote("ivf", src, dest, summary, "cmd")

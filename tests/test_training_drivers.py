@@ -380,3 +380,19 @@ def test_train_recipe2_stop_by_keeps_the_latest_weights_of_the_runs_it_trained(t
     keep_latest(["mc+a", "igev"], tmp_path, tmp_path / "ms")
     assert len(shipped) == 1 and shipped[0][shipped[0].index("--run") + 1] == \
         f"mc+a={tmp_path / 'recipe2' / 'mc+a_small'}"
+
+
+def test_a_finished_run_promoted_out_of_the_milestones_continues_from_its_shipped_file(tmp_path, monkeypatch):
+    import train_recipe2 as tr2
+
+    milestones = tmp_path / "milestones"
+    (milestones / "igev_sym").mkdir(parents=True)
+    (milestones / "igev_sym" / "igev_small.pt").write_bytes(b"x")
+    (tmp_path / "mca_small.pt").write_bytes(b"x")  # promoted: shipped, its milestone file removed
+    monkeypatch.setattr(tr2, "SHIPPED", tmp_path)
+    monkeypatch.setattr(tr2, "MILESTONES", milestones)
+    assert tr2.committed("mc+a", milestones) == tmp_path / "mca_small.pt"
+    assert tr2.committed("igev_sym", milestones) == milestones / "igev_sym" / "igev_small.pt"
+    assert not tr2.committed("ivf", milestones).is_file()  # neither: the run starts from scratch
+    other = tmp_path / "elsewhere"  # a folder the user named: only what is in it
+    assert tr2.committed("mc+a", other) == other / "mca_small.pt"

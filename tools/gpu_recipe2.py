@@ -41,7 +41,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from recipe_ablation import REAL_SYNTH
-from train_recipe2 import MILESTONES, RUNS, data_at, milestone_file, recipe, ship_command
+from train_recipe2 import MILESTONES, RUNS, committed, data_at, milestone_file, recipe, ship_command
 from train_small_models import CORPUS, RESULTS, SYNTH, checkpoint_step, evaluate_milestones, wait_until
 
 TOOLS = Path(__file__).resolve().parent
@@ -55,7 +55,7 @@ def packed_name(run: str) -> str:
 
 def train_command(run: str, root: Path, device: str, threads: int, workers: int, steps: int) -> list[str]:
     """`ivf train` for one long run, continuing from its committed milestone (or from scratch without one)."""
-    kept = MILESTONES / milestone_file(run)
+    kept = committed(run, MILESTONES)
     start = checkpoint_step(kept) if kept.is_file() else 0
     data, stop = data_at(start, root)
     cmd = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(threads)] + RUNS[run] + ["--data", data]

@@ -8,8 +8,8 @@ Reads every milestone evaluation the training driver kept (docs/results/recipe2/
 synthval_<set>_stepNNNNNN.json in the repo, tools/train_recipe2.py; with --root also RUNS/recipe2/<run>_small/)
 and plots mean EPE at k = 1 and k = 4 (right view grey) per run, one panel per (held-out set, k); prints the
 same numbers as a markdown table. Only held-out synthetic scenes: the real ones are measured once, at the
-end, for the report. --reference SET=JSON adds the shipped `ivf_small` (an `ivf eval`
-JSON on that held-out set) as a flat line: the mark a new run has to pass (default: the committed
+end, for the report. --reference SET=JSON adds the old-recipe `ivf_small` (20,000 steps, shipped until 2026-12-24; an
+`ivf eval` JSON on that held-out set) as a flat line: the mark a new run had to pass (default: the committed
 docs/results/shipped_ref/synthval.json and synthreal.json, where present). --gap A-B also prints A's EPE minus
 B's at the steps both have scored (like for like: same data, order and step; positive = A behind).
 """
@@ -66,13 +66,16 @@ def gap(data: dict[tuple[str, str], dict[str, dict[int, float]]], a: str, b: str
     return rows
 
 
+REFERENCE = "old-recipe ivf_small (20k)"  # the flat line's label
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--results", type=Path, default=RESULTS / "recipe2", help="the committed milestone scores")
     ap.add_argument("--root", type=Path, default=None, help="RUNS: also read RUNS/recipe2/<run>_small/")
     ap.add_argument("--out", type=Path, default=Path("tools/screenshots/learning_curve.png"))
     ap.add_argument("--reference", action="append", default=[], metavar="SET=JSON",
-                    help="the shipped ivf_small's `ivf eval` JSON on held-out set SET (plain, real): a flat line")
+                    help="the old-recipe ivf_small's `ivf eval` JSON on held-out set SET (plain, real): a flat line")
     ap.add_argument("--gap", default=None, metavar="A-B",
                     help="also print run A's EPE minus run B's at the steps both scored, e.g. ivf-igev")
     args = ap.parse_args()
@@ -90,7 +93,7 @@ def main() -> int:
     print("|---|---|---|" + "---|" * len(steps))
     for (set_name, k), by_run in sorted(data.items()):
         if (set_name, k) in ref:
-            by_run = {**by_run, "shipped ivf_small": {s: ref[(set_name, k)] for s in steps}}
+            by_run = {**by_run, REFERENCE: {s: ref[(set_name, k)] for s in steps}}
         panels.append((f"EPE px, {set_name} k={k}", {r: [pts.get(s) for s in steps] for r, pts in by_run.items()}))
         for r, pts in by_run.items():
             cells = " | ".join("–" if pts.get(s) is None else f"{pts[s]:.2f}" for s in steps)

@@ -177,23 +177,23 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
 REAL_SCENES = "## EPE / D1 on ../shared/data/stereo (23 real and synthetic scenes, evaluation only)"
 
 
-def real_scene_lines(name: str, summary: list[dict], eval_cmd: str) -> list[str]:
+def real_scene_lines(name: str, summary: list[dict], eval_cmd: str, note: str = "") -> list[str]:
     """The card's section on the real scenes: the table from `ivf eval`'s summary, or why there is none."""
-    body = ([f"Right view downsampled by k (bilinear) and grey; mean over scenes. Command: `{eval_cmd}`", "",
-             *table(name, summary)] if summary else
+    body = ([f"Right view downsampled by k (bilinear) and grey; mean over scenes. Command: `{eval_cmd}`"
+             + (f" {note}" if note else ""), "", *table(name, summary)] if summary else
             ["Not measured for this copy: it is a milestone of a run still training, and the real scenes are "
              "measured once, for the final report."])
     return [REAL_SCENES, "", *body, ""]
 
 
-def with_real_scenes(card_text: str, name: str, summary: list[dict], eval_cmd: str) -> str:
+def with_real_scenes(card_text: str, name: str, summary: list[dict], eval_cmd: str, note: str = "") -> str:
     """A card written by `card` with its real-scene section replaced (the rest, e.g. the training-log rows of a
     run whose state is gone, kept as written)."""
     head, found, rest = card_text.partition(REAL_SCENES)
     if not found:
         raise SystemExit(f"ship_checkpoints: the card of {name} has no section '{REAL_SCENES}'")
     _, nxt, tail = rest.partition("\n## ")
-    return head + "\n".join(real_scene_lines(name, summary, eval_cmd)) + (nxt + tail if nxt else "\n")
+    return head + "\n".join(real_scene_lines(name, summary, eval_cmd, note)) + (nxt + tail if nxt else "\n")
 
 
 def promote(name: str, src: Path, dest: Path, summary: list[dict], eval_cmd: str) -> Path:
@@ -209,8 +209,11 @@ def promote(name: str, src: Path, dest: Path, summary: list[dict], eval_cmd: str
     for f in (weights, card_md):
         if not f.exists():
             raise SystemExit(f"ship_checkpoints: no {f} to promote (commit the run's milestone first)")
-    text = with_real_scenes(card_md.read_text(), name, summary, eval_cmd)
-    if src.resolve() != dest.resolve():
+    moved = src.resolve() != dest.resolve()
+    note = (f"The weights it names in {src} are this file, byte for byte (promoted from there unchanged)."
+            if moved else "")
+    text = with_real_scenes(card_md.read_text(), name, summary, eval_cmd, note)
+    if moved:
         with atomic_file(dest / weights.name) as f:
             f.write(weights.read_bytes())
     with atomic_file(dest / card_md.name, "w") as f:

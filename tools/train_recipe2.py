@@ -78,7 +78,8 @@ def data_at(step: int, root: Path) -> tuple[str, int | None]:
 
 
 TOOLS = Path(__file__).resolve().parent
-MILESTONES = TOOLS.parent / "assets" / "checkpoints" / "milestones"
+SHIPPED = TOOLS.parent / "assets" / "checkpoints"
+MILESTONES = SHIPPED / "milestones"
 
 
 def milestone_file(run: str) -> str:
@@ -86,6 +87,15 @@ def milestone_file(run: str) -> str:
     a folder of the run's name when the run is a variant of its model (igev_sym/igev_small.pt)."""
     model = RUNS[run][1]
     return ("" if run == model else f"{run}/") + f"{checkpoint_stem(model)}_small.pt"
+
+
+def committed(run: str, folder: Path = MILESTONES) -> Path:
+    """The committed weights a run without a training state continues from: its milestone file in `folder`; for
+    the default folder, where a finished run's milestone was promoted (tools/ship_checkpoints.py --promote) and
+    removed, the shipped file of that name in assets/checkpoints."""
+    kept = Path(folder) / milestone_file(run)
+    shipped = SHIPPED / milestone_file(run)
+    return shipped if not kept.is_file() and Path(folder) == MILESTONES and shipped.is_file() else kept
 
 
 def ship_command(run: str, root: Path, dest: Path = MILESTONES) -> list[str]:
@@ -155,7 +165,7 @@ def main() -> int:
             return 1
     base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads)]
     runs = {n: args.root / "recipe2" / f"{n}_small" for n in names}
-    kept = {n: Path(args.continue_from) / milestone_file(n) for n in names} if args.continue_from else {}
+    kept = {n: committed(n, Path(args.continue_from)) for n in names} if args.continue_from else {}
     stop = min(args.until or args.steps, args.steps)
     stop_at = deadline(args.stop_by) if args.stop_by else None
     moved: list[str] = []
