@@ -2,7 +2,7 @@
 step timed in the same run as the reference ratio (the host's speed drifts: compare within one run).
 
     python benchmarks/train_step.py [--batch 4] [--crop 192 256] [--iters 8] [--precision auto|bf16|fp32] [--rounds 3]
-        [--depthwise fp32|bf16|both]
+        [--depthwise fp32|bf16|both] [--batchnorm frozen|train|auto]
         [--models ivf:small,ivf:small:corr.backbone=convnext_atto,igev:small,mc:small,igev:full]
 
 A model spec is NAME:SIZE[:SETTING[;SETTING]] with `--set`-style settings (ivf.models.settings).
@@ -26,14 +26,14 @@ from ivf.training.components import batchnorm2d_names, freeze_batchnorm2d
 
 
 def make_step(name: str, size: str, batch: int, crop: tuple[int, int], iters: int, precision: str,
-              settings: tuple[str, ...] = (), depthwise_fp32: bool = True):
+              settings: tuple[str, ...] = (), depthwise_fp32: bool = True, batchnorm: str = "frozen"):
     model = load(name, size=size, random_weights=True, settings=settings)
     if not depthwise_fp32:  # back to plain Conv2d: depthwise convolutions under bf16 autocast too
         for m in model.modules():
             if type(m) is CPUDepthwiseConv2d:
                 m.__class__ = torch.nn.Conv2d
     model.train()
-    freeze_batchnorm2d(model, batchnorm2d_names(model, "auto"))  # as the trainer does from scratch (none)
+    freeze_batchnorm2d(model, batchnorm2d_names(model, batchnorm))  # the trainer's --batchnorm policy
     opt = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=1e-5, eps=1e-8, foreach=True)
     h, w = crop
     g = torch.Generator().manual_seed(0)
@@ -68,6 +68,9 @@ def main() -> None:
     ap.add_argument("--depthwise", default="fp32", choices=["fp32", "bf16", "both"],
                     help="depthwise convolutions in fp32 under bf16 autocast (the library's default), in bf16 "
                          "(plain autocast), or both side by side")
+    ap.add_argument("--batchnorm", default="frozen", choices=["frozen", "train", "auto"],
+                    help="BatchNorm2d policy as `ivf train --batchnorm` (default frozen: the shipped recipe, "
+                         "tools/train_recipe2.py)")
     ap.add_argument("--profile", action="store_true",
                     help="after the timing, profile one step of each model (torch.profiler) and print its costliest "
                          "convolutions by input shape")
@@ -86,7 +89,7 @@ def main() -> None:
         settings = tuple(x for x in extra.split(";") if x)
         for fp32 in modes:
             model, step = make_step(name, size, args.batch, tuple(args.crop), args.iters, args.precision, settings,
-                                    depthwise_fp32=fp32)
+                                    depthwise_fp32=fp32, batchnorm=args.batchnorm)
             step()  # warm-up
             label = size + (":" + extra if extra else "") + ("" if len(modes) == 1 else
                                                              f" dw {'fp32' if fp32 else 'bf16'}")
