@@ -1,6 +1,8 @@
 """Per-pixel confidence (Prediction.confidence): range, resolution, and low where the pair is ambiguous."""
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 import torch
@@ -57,6 +59,7 @@ TEXTURELESS_DEFECT = pytest.mark.xfail(strict=True, reason="the shipped networks
                                        "ambiguity on this pair (README 'Confidence')")
 
 
+@functools.cache  # one forward per model for both tests below
 def _confidence_on_ambiguous_pair(name):
     model = ivf.models.load(name, quiet=True)
     left, right, disp, flat = _ambiguous_pair()

@@ -61,7 +61,6 @@ def test_a_shipped_card_quotes_the_command_that_made_its_real_scene_table():
 
 
 def test_promotion_ships_the_committed_bytes_and_fills_only_the_real_scene_section(tmp_path):
-    import json
 
     import pytest
 
@@ -72,13 +71,8 @@ def test_promotion_ships_the_committed_bytes_and_fills_only_the_real_scene_secti
     milestone_card = ship.card("mc+a", meta, [{"loss": "5.0", "epe": "4.0"}], [], 1_000_000, scores=scores)
     (src / "mca_small.md").write_text(milestone_card)
     (src / "mca_small.pt").write_bytes(b"fp16 weights")
-    runs = tmp_path / "a.json", tmp_path / "b.json"
-    runs[0].write_text(json.dumps({"summary": [{"model": "mc+a", "factor": 1.0, "color": "gray", "epe": 2.0,
-                                                "d1": 9.0}]}))
-    runs[1].write_text(json.dumps({"summary": [{"model": m, "factor": 1.0, "color": "gray", "epe": 7.0, "d1": 1.0}
-                                               for m in ("mc+a", "sgbm")]}))
-    summary = ship.merged_summary(list(runs))
-    assert [(r["model"], r["epe"]) for r in summary] == [("mc+a", 2.0), ("sgbm", 7.0)]  # the first file wins
+    summary = [{"model": "mc+a", "factor": 1.0, "color": "gray", "epe": 2.0, "d1": 9.0},
+               {"model": "sgbm", "factor": 1.0, "color": "gray", "epe": 7.0, "d1": 1.0}]
     out = ship.promote("mc+a", src, dest, summary, "ivf eval --json X")
     assert out == dest / "mca_small.pt" and out.read_bytes() == b"fp16 weights"
     text = (dest / "mca_small.md").read_text()
@@ -89,6 +83,8 @@ def test_promotion_ships_the_committed_bytes_and_fills_only_the_real_scene_secti
     note = f"The weights it names in {src} are this file, byte for byte (promoted from there unchanged)."
     assert text.replace("\n".join(ship.real_scene_lines("mc+a", summary, "ivf eval --json X", note)), "") == \
         milestone_card.replace("\n".join(ship.real_scene_lines("mc+a", [], "")), "")
+    # a result without SGBM (igev_sym's run) tables the network alone, no row of dashes
+    assert ship.table("mc+a", summary[:1])[2:] == ["| mc+a | 2.00 / 9.0 |"]
     with pytest.raises(SystemExit, match="no rows for ivf"):
         ship.promote("ivf", src, dest, summary, "cmd")
     with pytest.raises(SystemExit, match="no .*igev_small.pt"):

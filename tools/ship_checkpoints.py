@@ -221,26 +221,15 @@ def promote(name: str, src: Path, dest: Path, summary: list[dict], eval_cmd: str
     return dest / weights.name
 
 
-def merged_summary(paths: list[Path]) -> list[dict]:
-    """The summaries of several `ivf eval` JSONs; where two have a (model, factor, colour) row, the first wins."""
-    out, seen = [], set()
-    for path in paths:
-        for r in json.loads(path.read_text())["summary"]:
-            key = (r["model"], r["factor"], r.get("color"))
-            if key not in seen:
-                seen.add(key)
-                out.append(r)
-    return out
-
-
 def table(name: str, summary: list[dict]) -> list[str]:
-    """Markdown rows `model | k=… |` (EPE / D1) for `name` and SGBM from an `ivf eval` summary."""
+    """Markdown rows `model | k=… |` (EPE / D1) for `name`, and SGBM where the summary has it, from an `ivf eval`
+    summary."""
     lines = []
     rows_m = [s for s in summary if s["model"] in (name, "sgbm")]
     factors = sorted({s["factor"] for s in rows_m})
     lines.append("| model | " + " | ".join(f"k={f:g}" for f in factors) + " |")
     lines.append("|---|" + "---|" * len(factors))
-    for m in (name, "sgbm"):
+    for m in (name, *(["sgbm"] if any(s["model"] == "sgbm" for s in rows_m) else [])):  # SGBM where it was run
         lines.append(f"| {m} | " + " | ".join(cells(rows_m, m, factors)) + " |")
     return lines
 
@@ -257,9 +246,7 @@ def cells(summary: list[dict], model: str, factors: list[float]) -> list[str]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", type=Path, default=None)
-    ap.add_argument("--eval", type=Path, action="append", default=[],
-                    help="ivf eval JSON on ../shared/data/stereo (repeatable: where two have a row for a model "
-                         "and k, the first wins)")
+    ap.add_argument("--eval", type=Path, default=None, help="ivf eval JSON on ../shared/data/stereo")
     ap.add_argument("--eval-cmd", default=EVAL_CMD,
                     help="the command that wrote --eval, quoted in the cards (e.g. from tools/final_eval.py's "
                          "commands.json)")
@@ -282,7 +269,7 @@ def main() -> int:
     from ivf.models import checkpoint_stem
     from ivf.models.checkpoint import atomic_torch_save
 
-    summary = merged_summary(args.eval)
+    summary = json.loads(args.eval.read_text())["summary"] if args.eval else []
     synth = json.loads(args.synth_eval.read_text())["summary"] if args.synth_eval else None
     dest = args.dest
     dest.mkdir(parents=True, exist_ok=True)
