@@ -114,15 +114,24 @@ def main() -> None:
             profile_step(f"{name}:{size}", step)
 
 
-def profile_step(label: str, step, top: int = 6) -> None:
-    """One step under torch.profiler: its costliest convolution calls (forward and backward) by input shape."""
+CONV_OPS = ("aten::convolution_backward", "aten::mkldnn_convolution")
+
+
+def profile_step(label: str, step, top: int = 10) -> None:
+    """One step under torch.profiler: the convolutions' share of it, and its costliest convolution calls (forward
+    and backward) by input shape."""
     from torch.profiler import ProfilerActivity, profile
 
     with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
         step()
-    events = [e for e in prof.key_averages(group_by_input_shape=True)
-              if e.key in ("aten::convolution_backward", "aten::mkldnn_convolution")]
-    print(f"\n{label}: costliest convolutions of one step (self CPU ms, calls, input shapes)")
+    totals = prof.key_averages()
+    step_ms = sum(e.self_cpu_time_total for e in totals) / 1e3
+    share = {k: sum(e.self_cpu_time_total for e in totals if e.key == k) / 1e3 for k in CONV_OPS}
+    print(f"\n{label}: one step {step_ms:.0f} ms self CPU; convolution backward {share[CONV_OPS[0]]:.0f} ms "
+          f"({100 * share[CONV_OPS[0]] / step_ms:.0f} %), forward {share[CONV_OPS[1]]:.0f} ms "
+          f"({100 * share[CONV_OPS[1]] / step_ms:.0f} %)")
+    events = [e for e in prof.key_averages(group_by_input_shape=True) if e.key in CONV_OPS]
+    print(f"{label}: costliest convolutions of one step (self CPU ms, calls, input shapes)")
     for e in sorted(events, key=lambda e: -e.self_cpu_time_total)[:top]:
         print(f"  {e.key:28s} {e.self_cpu_time_total / 1e3:8.1f} ms  x{e.count:<3d} {str(e.input_shapes)[:90]}")
 

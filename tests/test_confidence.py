@@ -54,7 +54,8 @@ def test_joint_confidence_is_low_when_either_volume_disagrees():
 # Known defect of the shipped 30,000-step networks (README "Confidence"): their support-based confidence is no
 # lower inside the pasted textureless square than on the textured background (flat / textured means 0.40 / 0.37
 # for ivf, 0.80 / 0.76 igev, 0.145 / 0.140 mc). The 20,000/10,000-step weights shipped before passed only narrowly
-# (0.348 / 0.357, 0.707 / 0.716, 0.122 / 0.137) and, with the square moved, not at all. strict: a fix makes it pass.
+# (0.348 / 0.357, 0.707 / 0.716, 0.122 / 0.137); tools/confidence_textureless.py measures other squares. strict: a
+# fix makes it pass.
 TEXTURELESS_DEFECT = pytest.mark.xfail(strict=True, reason="the shipped networks' confidence misses textureless "
                                        "ambiguity on this pair (README 'Confidence')")
 
