@@ -2,7 +2,7 @@
 step timed in the same run as the reference ratio (the host's speed drifts: compare within one run).
 
     python benchmarks/train_step.py [--batch 4] [--crop 192 256] [--iters 8] [--precision auto|bf16|fp32] [--rounds 3]
-        [--depthwise fp32|bf16|both] [--batchnorm frozen|train|auto]
+        [--depthwise fp32|bf16|both] [--batchnorm frozen|train|auto] [--compile off|on|both]
         [--models ivf:small,ivf:small:corr.backbone=convnext_atto,igev:small,mc:small,igev:full]
 
 A model spec is NAME:SIZE[:SETTING[;SETTING]] with `--set`-style settings (ivf.models.settings).
@@ -26,7 +26,8 @@ from ivf.training.components import batchnorm2d_names, freeze_batchnorm2d
 
 
 def make_step(name: str, size: str, batch: int, crop: tuple[int, int], iters: int, precision: str,
-              settings: tuple[str, ...] = (), depthwise_fp32: bool = True, batchnorm: str = "frozen"):
+              settings: tuple[str, ...] = (), depthwise_fp32: bool = True, batchnorm: str = "frozen",
+              compiled: bool = False):
     model = load(name, size=size, random_weights=True, settings=settings)
     if not depthwise_fp32:  # back to plain Conv2d: depthwise convolutions under bf16 autocast too
         for m in model.modules():
@@ -41,18 +42,24 @@ def make_step(name: str, size: str, batch: int, crop: tuple[int, int], iters: in
     right = torch.rand(batch, 3, h, w, generator=g) * 255
     gt = torch.rand(batch, 1, h, w, generator=g) * 64
     dtype = torch.bfloat16 if precision == "bf16" else None
+    net = torch.compile(model) if compiled else model  # inductor: the forward, and so its backward
 
     def step() -> float:
         t = time.perf_counter()
         opt.zero_grad(set_to_none=True)
         with torch.autocast("cpu", dtype=dtype, enabled=dtype is not None):
-            pred = model(left, right, iters=iters, left_degraded=left)
+            pred = net(left, right, iters=iters, left_degraded=left)
             loss, _ = model_loss(name, pred, gt)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         return time.perf_counter() - t
 
+    def forward() -> None:  # the step's forward alone, without autograd (to count its FLOPs by module)
+        with torch.no_grad(), torch.autocast("cpu", dtype=dtype, enabled=dtype is not None):
+            net(left, right, iters=iters, left_degraded=left)
+
+    step.forward = forward
     return model, step
 
 
@@ -71,6 +78,13 @@ def main() -> None:
     ap.add_argument("--batchnorm", default="frozen", choices=["frozen", "train", "auto"],
                     help="BatchNorm2d policy as `ivf train --batchnorm` (default frozen: the shipped recipe, "
                          "tools/train_recipe2.py)")
+    ap.add_argument("--compile", default="off", choices=["off", "on", "both"],
+                    help="torch.compile (inductor) the model's forward, and so its backward; both: each model "
+                         "plain and compiled side by side (the warm-up step pays the compile time, printed)")
+    ap.add_argument("--flops", action="store_true",
+                    help="after the timing, count the FLOPs of one step of each model (torch.utils.flop_counter: "
+                         "matmuls and convolutions, forward and backward), the rate its median step reaches, and "
+                         "this host's fp32 matrix-multiply rate on the same threads for scale")
     ap.add_argument("--profile", action="store_true",
                     help="after the timing, profile one step of each model (torch.profiler) and print its costliest "
                          "convolutions by input shape")
@@ -85,15 +99,20 @@ def main() -> None:
     specs = [(s.split(":") + [""])[:3] for s in args.models.split(",")]
     steps = {}
     modes = {"fp32": [True], "bf16": [False], "both": [True, False]}[args.depthwise]
+    compiles = {"off": [False], "on": [True], "both": [False, True]}[args.compile]
     for name, size, extra in specs:
         settings = tuple(x for x in extra.split(";") if x)
         for fp32 in modes:
-            model, step = make_step(name, size, args.batch, tuple(args.crop), args.iters, args.precision, settings,
-                                    depthwise_fp32=fp32, batchnorm=args.batchnorm)
-            step()  # warm-up
-            label = size + (":" + extra if extra else "") + ("" if len(modes) == 1 else
-                                                             f" dw {'fp32' if fp32 else 'bf16'}")
-            steps[(name, label)] = (step, sum(p.numel() for p in model.parameters()))
+            for compiled in compiles:
+                model, step = make_step(name, size, args.batch, tuple(args.crop), args.iters, args.precision,
+                                        settings, depthwise_fp32=fp32, batchnorm=args.batchnorm, compiled=compiled)
+                label = size + (":" + extra if extra else "") + ("" if len(modes) == 1 else
+                                                                 f" dw {'fp32' if fp32 else 'bf16'}")
+                label += " compiled" if compiled else ""
+                warm = step()  # warm-up (and the compile)
+                if compiled:
+                    print(f"{name}:{label}: first step (compile included) {warm:.0f} s", flush=True)
+                steps[(name, label)] = (step, sum(p.numel() for p in model.parameters()))
     times = {k: [] for k in steps}
     for _ in range(args.rounds):
         for k, (step, _) in steps.items():
@@ -103,15 +122,63 @@ def main() -> None:
                None)
     print(f"train step: batch {args.batch}, crop {args.crop[0]}x{args.crop[1]}, iters {args.iters}, "
           f"{args.precision}, {args.threads} threads, median of {args.rounds} rounds")
-    print(f"{'model':<40}{'params':>10}{'s/step':>10}{'min':>8}{'max':>8}{'vs igev full':>14}")
+    print(f"{'model':<50}{'params':>10}{'s/step':>10}{'min':>8}{'max':>8}{'vs igev full':>14}")
     for (name, size), ts in times.items():
         med = statistics.median(ts)
         ratio = f"{med / ref:.2f}" if ref else "-"
-        print(f"{name + ':' + size:<40}{steps[(name, size)][1] / 1e6:>9.2f}M{med:>10.2f}{min(ts):>8.2f}"
+        print(f"{name + ':' + size:<50}{steps[(name, size)][1] / 1e6:>9.2f}M{med:>10.2f}{min(ts):>8.2f}"
               f"{max(ts):>8.2f}{ratio:>14}")
+    if args.flops:
+        rate = matmul_rate()
+        print(f"\nfp32 matrix multiply (2048x2048, {args.threads} threads): {rate:.0f} GFLOP/s")
+        for (name, size), (step, _) in steps.items():
+            count_flops(f"{name}:{size}", step, statistics.median(times[(name, size)]), rate)
+            flops_by_module(f"{name}:{size}", step.forward)
     if args.profile:
         for (name, size), (step, _) in steps.items():
             profile_step(f"{name}:{size}", step)
+
+
+def matmul_rate(n: int = 2048, reps: int = 10) -> float:
+    """GFLOP/s of an fp32 n x n matrix multiply: what this host's convolution kernels could reach at best."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    t = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return 2 * n ** 3 * reps / (time.perf_counter() - t) / 1e9
+
+
+def count_flops(label: str, step, seconds: float, rate: float) -> None:
+    """FLOPs of one step (forward and backward) by operator; the step's rate against the matmul rate."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False, depth=1)
+    with counter:
+        step()
+    total = counter.get_total_flops() / 1e9
+    print(f"\n{label}: {total:.1f} GFLOP per step, {total / seconds:.1f} GFLOP/s at its median {seconds:.2f} s "
+          f"({100 * total / seconds / rate:.0f} % of the matmul rate; at that rate the step would take "
+          f"{total / rate:.2f} s)")
+    ops = counter.get_flop_counts()["Global"]
+    for op, n in sorted(ops.items(), key=lambda kv: -kv[1]):
+        print(f"  {str(op):40s} {n / 1e9:8.1f} GFLOP ({100 * n / 1e9 / total:4.1f} %)")
+
+
+def flops_by_module(label: str, forward, share: float = 0.02) -> None:
+    """FLOPs of one forward by module, two levels deep (the modules over `share` of it). The backward is left out:
+    the counter's module attribution is only reliable for the forward."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False, depth=3)
+    with counter:
+        forward()
+    total = counter.get_total_flops() / 1e9
+    print(f"{label}: one forward {total:.1f} GFLOP; by module (> {100 * share:.0f} %):")
+    mods = {k: sum(v.values()) / 1e9 for k, v in counter.get_flop_counts().items() if k.count(".") in (1, 2)}
+    for k, v in sorted(mods.items(), key=lambda kv: -kv[1]):
+        if v > share * total:
+            print(f"  {k:50s} {v:8.2f} GFLOP ({100 * v / total:4.1f} %)")
 
 
 CONV_OPS = ("aten::convolution_backward", "aten::mkldnn_convolution")
