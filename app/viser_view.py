@@ -35,12 +35,12 @@ LATEST = "latest run"
 PAGE_PATH = "/page/"
 
 # Default of the minimum-confidence slider, chosen on the 48 held-out synthetic scenes by a rule fixed first
-# (tools/confidence_threshold.py: the largest threshold that keeps >= 90 % of the pixels within 1 px): for
-# the shipped 30,000-step ivf_small at k = 1 and 4 grey, 0.30 keeps 97.6 % of them and drops 34.0 % of those off
-# by more than 3 px (the flying points at depth edges among them); 0.35 would keep only 51.7 % (the 20,000-step
-# weights shipped before gave the same default: 96.0 % / 33.9 %, 0.35 43.7 %). The scale is the model's own
+# (tools/confidence_threshold.py: the largest threshold that keeps >= 90 % of the pixels within 1 px): for the
+# shipped 30,000-step ivf_small at k = 1 and 4 grey, with the confidence definition of 2026-12-24 (C_cat support
+# times the left view's texture support), 0.65 keeps 90.8 % of them and drops 31.5 % of those off by more than
+# 3 px (the flying points at depth edges among them); 0.70 would keep 88.9 %. The scale is the model's own
 # (ivf.nn.confidence), so the slider moves in steps of 0.01.
-DEFAULT_MIN_CONFIDENCE = 0.3
+DEFAULT_MIN_CONFIDENCE = 0.65
 
 
 def page_url(viser_url: str, page_id: str) -> str:

@@ -4,9 +4,9 @@ interleaved in one run (issue 16: "cheap enough to be always on").
 usage: .venv/bin/python benchmarks/confidence_overhead.py [--models ivf,igev,mc] [--size small]
            [--resolution 384x512] [--rounds 5] [--threads 2]
 
-"off" replaces the confidence function the model module calls (`joint_confidence` / `support_confidence`)
-with one returning None, so the forward is otherwise identical (IGEV's raw correlation at the levels, which
-only the confidence needs, is still computed "off": its overhead is a lower bound). Prints median seconds of
+"off" replaces the confidence function the model module calls (`support_confidence`) with one returning None,
+so the forward is otherwise identical (the left view's texture support, applied only to a confidence, is skipped
+with it). Prints median seconds of
 each and the overhead in per cent.
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 # the module of each network and the confidence function it calls (ivf.nn.confidence)
-MODULES = {"ivf": ("ivf.models.ivf_astereo", "joint_confidence"), "igev": ("ivf.models.igev", "joint_confidence"),
+MODULES = {"ivf": ("ivf.models.ivf_astereo", "support_confidence"), "igev": ("ivf.models.igev", "support_confidence"),
            "mc": ("ivf.models.mc", "support_confidence"), "mc+a": ("ivf.models.mc", "support_confidence")}
 
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import ivf.models
-from ivf.nn.confidence import joint_confidence, support_confidence, window_mass
+from ivf.nn.confidence import support_confidence, texture, window_mass, with_texture
 from tests.conftest import make_pair
 
 
@@ -39,25 +39,24 @@ def test_window_mass_by_hand():
     assert conf.shape == (2, 1, 24, 32) and conf.min() >= 0 and conf.max() <= 1
 
 
-def test_joint_confidence_is_low_when_either_volume_disagrees():
-    d = torch.full((1, 1, 8, 8), 16.0)  # level 2 at stride 8
-    sharp = torch.full((1, 5, 1, 1), -30.0)
-    sharp[:, 2] = 30.0  # all mass at the estimate
-    flat = torch.zeros(1, 5, 1, 1)
-    both = joint_confidence(sharp, sharp, d, stride=8)
-    one = joint_confidence(sharp, flat, d, stride=8)
-    assert torch.allclose(both, torch.ones_like(both), atol=1e-4)
-    expected = (support_confidence(sharp, d, 8) * support_confidence(flat, d, 8)).sqrt()
-    assert torch.allclose(one, expected) and float(one.max()) < 0.8
+def test_texture_support_by_hand():
+    img = torch.full((2, 3, 40, 64), 128.0)
+    img[:, :, :, 32:] = torch.tensor([0.0, 255.0]).repeat(16)  # right half: one-pixel stripes, std 127.5
+    t = texture(img, window=9, sigma=2.0)
+    assert t.shape == (2, 1, 40, 64) and float(t.min()) >= 0 and float(t.max()) <= 1
+    assert float(t[..., :27].max()) == 0.0  # flat, farther than the half window from the stripes
+    assert float(t[..., 37:].min()) == 1.0
+    noise = 128 + torch.randn(1, 1, 64, 64, generator=torch.Generator().manual_seed(0)).expand(-1, 3, -1, -1)
+    low = texture(noise, window=17, sigma=2.0)[..., 8:-8, 8:-8]  # std 1 grey level: half of sigma
+    assert 0.4 < float(low.mean()) < 0.6
 
 
-# Known defect of the shipped 30,000-step networks (README "Confidence"): their support-based confidence is no
-# lower inside the pasted textureless square than on the textured background (flat / textured means 0.40 / 0.37
-# for ivf, 0.80 / 0.76 igev, 0.145 / 0.140 mc). The 20,000/10,000-step weights shipped before passed only narrowly
-# (0.348 / 0.357, 0.707 / 0.716, 0.122 / 0.137); tools/confidence_textureless.py measures other squares. strict: a
-# fix makes it pass.
-TEXTURELESS_DEFECT = pytest.mark.xfail(strict=True, reason="the shipped networks' confidence misses textureless "
-                                       "ambiguity on this pair (README 'Confidence')")
+def test_texture_scales_a_support_where_the_left_view_is_flat():
+    support = torch.full((1, 1, 40, 64), 0.9)
+    img = torch.full((1, 3, 40, 64), 128.0)
+    img[:, :, :, 32:] = torch.tensor([0.0, 255.0]).repeat(16)
+    conf = with_texture(support, img)
+    assert float(conf[..., :20].max()) == 0.0 and float(conf[..., 44:].min()) == pytest.approx(0.9)
 
 
 @functools.cache  # one forward per model for both tests below
@@ -77,7 +76,7 @@ def test_confidence_is_full_resolution_and_in_range(name):
     assert float(conf.min()) >= 0.0 and float(conf.max()) <= 1.0
 
 
-@pytest.mark.parametrize("name", ["sgbm", *(pytest.param(n, marks=TEXTURELESS_DEFECT) for n in ("igev", "mc", "ivf"))])
+@pytest.mark.parametrize("name", ["sgbm", "igev", "mc", "ivf"])
 def test_confidence_is_low_where_the_pair_is_textureless(name):
     pred, disp, flat = _confidence_on_ambiguous_pair(name)
     c = pred.confidence[0, 0].numpy()

@@ -15,7 +15,7 @@ import sys
 import numpy as np
 from train_small_models import held_out_arguments, held_out_pairs
 
-THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(1, 13))
+THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(1, 20))
 KEEP_GOOD = 0.90
 
 

@@ -11,6 +11,7 @@ import torch.nn as nn
 
 from ivf.errors import UserError
 from ivf.models.branches import normalize
+from ivf.nn.confidence import with_texture
 from ivf.padding import InputPadder
 from ivf.prediction import IterationRecord, Prediction
 
@@ -137,7 +138,8 @@ class StereoNetwork(nn.Module):
         pred.disp_init = None if pred.disp_init is None else unpad(pred.disp_init).float()
         pred.disp_cat_seq = [unpad(d).float() for d in pred.disp_cat_seq]
         pred.disp_cor_seq = [unpad(d).float() for d in pred.disp_cor_seq]
-        pred.confidence = None if pred.confidence is None else unpad(pred.confidence).float()
+        if pred.confidence is not None:  # the volume's support times the left view's texture support
+            pred.confidence = with_texture(unpad(pred.confidence).float(), left)
         if trace:
             pred.trace = rec.records
             pred.volume_scale = self.config.stride

@@ -19,7 +19,7 @@ from ivf.models.branches import (
     upsample_init,
 )
 from ivf.models.configs import IGEVConfig
-from ivf.nn.confidence import joint_confidence
+from ivf.nn.confidence import support_confidence
 from ivf.nn.extractors import MultiBasicEncoder
 from ivf.nn.lookup import GeometryLookup
 from ivf.nn.upsampling import soft_argmin
@@ -78,15 +78,12 @@ class IGEVStereo(StereoNetwork):
         pred = Prediction(disparity=seq[-1], disp_cat_seq=seq if self.training else seq[-1:])
         if self.training:
             pred.disp_init = upsample_init(self, cfg, init, co)
-        raw = None
-        if not self.training:  # GEV classifier and raw correlation (ivf.nn.confidence: chosen by held-out AUSE)
-            with full_precision(l):
-                raw = correlation_at_levels(corr, cfg.levels)  # B,D,h,w
-            pred.confidence = joint_confidence(co.init_logits, raw, pred.disparity, cfg.stride)  # B,1,H,W
+        if not self.training:  # the GEV classifier's support (ivf.nn.confidence: chosen by held-out AUSE)
+            pred.confidence = support_confidence(co.init_logits, pred.disparity, cfg.stride)  # B,1,H,W
         if trace:
             with full_precision(l):
                 logp_cat = torch.log_softmax(co.init_logits.float(), 1).detach().cpu()
-                raw = correlation_at_levels(corr, cfg.levels) if raw is None else raw
+                raw = correlation_at_levels(corr, cfg.levels)  # B,D,h,w
                 logp_cor = torch.log_softmax(raw, 1).detach().cpu()
             pred.volumes = {"cor": logp_cor, "cat": logp_cat}
         return pred

@@ -31,7 +31,7 @@ from ivf.models.branches import (
     upsample_init,
 )
 from ivf.models.configs import IVFConfig
-from ivf.nn.confidence import joint_confidence
+from ivf.nn.confidence import support_confidence
 from ivf.nn.extractors import ContextHeads, MultiBasicEncoder
 from ivf.nn.lookup import GeometryLookup, PeakLookup
 from ivf.nn.upsampling import convex_upsample, soft_argmin
@@ -151,7 +151,7 @@ class IVFAStereo(StereoNetwork):
         if self.training:
             pred.disp_init = upsample_init(self, cfg, init, co)
         else:
-            pred.confidence = joint_confidence(co.init_logits, vol[:, 0], pred.disparity, cfg.stride)  # B,1,H,W
+            pred.confidence = support_confidence(co.init_logits, pred.disparity, cfg.stride)  # B,1,H,W (C_cat)
         if trace:
             with full_precision(l):
                 pred.volumes = {"cor": torch.log_softmax(vol[:, 0].float(), 1).detach().cpu(),

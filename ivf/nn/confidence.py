@@ -1,17 +1,17 @@
-"""Per-pixel confidence of a disparity estimate, from the distributions the networks already compute.
+"""Per-pixel confidence of a disparity estimate, from the distributions the networks already compute and the
+texture of the left view.
 
-Networks ("support"): the probability mass a matching distribution (softmax over the disparity levels) puts
-within one level of the final estimate. IGEV and IVF have two distributions and use the geometric mean of
-both supports (`joint_confidence`): the regularised concatenation volume's (the GEV classifier, C_cat) and the
-raw correlation's (IGEV's all-pairs correlation sampled at the levels, IVF's C_cor). MC-Stereo(+A) has only
-its correlation volume. Chosen on the 48 held-out synthetic scenes (tools/confidence_definitions.py, k = 1
-and 4 grey, mean AUSE px, shipped small weights): ivf C_cat 0.88, C_cat·C_cor 1.69, C_cor 2.70; igev 0.97,
-1.47, 1.71; mc C_cor 4.09 (mass within r = 1 level beat r = 2 on the mean over the three). C_cat alone orders
-errors best but is about 0.99 inside a textureless patch, where no disparity can be matched (the hourglass
-fills it in, confidently): the requirement that confidence is low there (tests/test_confidence.py) rules it
-out, and the product is the best definition that meets it. A textureless or occluded pixel has a flat raw
-distribution (low mass anywhere); a repetitive one has several peaks (mass split); a depth edge has a split
-regularised one.
+Networks: the probability mass a matching distribution (softmax over the disparity levels) puts within one level
+of the final estimate ("support"), times the left view's texture support (`texture`: local grey-level standard
+deviation over 17 x 17 px, divided by 2 grey levels, clamped to 1). IGEV and IVF use their regularised
+concatenation volume (the GEV classifier, C_cat), MC-Stereo(+A) its correlation volume, the only one it has.
+Chosen on the 48 + 48 held-out synthetic scenes (plain and `--style real`; tools/confidence_definitions.py, k = 1
+and 4 grey, mean AUSE px, the 30,000-step weights; rule fixed before the run): this family at r = 1, window 17,
+sigma 2 had the lowest mean AUSE over ivf, igev and mc on both sets among the definitions that are lower inside a
+textureless square (tests/test_confidence.py), 1.704 against 1.733 for the definition shipped before (the
+geometric mean of the C_cat and C_cor supports, which with these weights is not lower there). The volumes alone
+cannot see a textureless surface: the networks fill it in, confidently. A repetitive surface has several peaks
+(mass split); a depth edge a split regularised volume.
 SGBM: a left-right consistency check (ivf.models.sgbm).
 
 All confidences are B,1,H,W in [0, 1] at the full resolution of the left image, computed once after the last
@@ -49,11 +49,21 @@ def support_confidence(logits: torch.Tensor, disp_px: torch.Tensor, stride: int,
     return to_full_resolution(window_mass(prob, disp_levels, radius), tuple(disp_px.shape[-2:]))
 
 
+TEXTURE_WINDOW, TEXTURE_SIGMA = 17, 2.0  # px, grey levels (chosen as the module docstring says)
+
+
+def texture(left: torch.Tensor, window: int = TEXTURE_WINDOW, sigma: float = TEXTURE_SIGMA) -> torch.Tensor:
+    """Texture support of the left view: its local grey-level standard deviation over a window x window box
+    (0..255 scale), divided by `sigma` and clamped to [0, 1]. left: B,3,H,W 0..255 -> B,1,H,W. A surface without
+    texture above `sigma` (the level of sensor noise on a plain wall) cannot be matched whatever a volume says."""
+    grey = left.float().mean(1, keepdim=True)  # B,1,H,W
+    pool = dict(kernel_size=window, stride=1, padding=window // 2, count_include_pad=False)
+    mean = F.avg_pool2d(grey, **pool)
+    var = (F.avg_pool2d(grey * grey, **pool) - mean * mean).clamp_min(0.0)
+    return (var.sqrt() / sigma).clamp(0.0, 1.0)
+
+
 @torch.no_grad()
-def joint_confidence(cat_logits: torch.Tensor, cor_logits: torch.Tensor, disp_px: torch.Tensor, stride: int,
-                     radius: float = 1.0) -> torch.Tensor:
-    """sqrt(support(C_cat) * support(C_cor)) of disp_px (B,1,H,W px); both logits B,D,h,w at levels of `stride`
-    px on the same padded 1/stride grid -> B,1,H,W in [0, 1] (low where either distribution disagrees)."""
-    cat = support_confidence(cat_logits, disp_px, stride, radius)
-    cor = support_confidence(cor_logits, disp_px, stride, radius)
-    return (cat * cor).sqrt()
+def with_texture(support: torch.Tensor, left: torch.Tensor) -> torch.Tensor:
+    """A network's support confidence (B,1,H,W) times the texture support of its left view (B,3,H,W 0..255)."""
+    return support * texture(left)
