@@ -149,8 +149,8 @@ class PageSink:
 
 
 def _spread(conf: np.ndarray) -> tuple[float, float]:
-    """The 1st and 99th percentiles of a confidence map: each model's confidence has its own scale (ivf's sits
-    around 0.3), so the page stretches it between these and says them in the caption."""
+    """The 1st and 99th percentiles of a confidence map: each model's confidence has its own scale (ivf's spreads
+    between 0 and 1, mc's near 0.1), so the page stretches it between these and says them in the caption."""
     c = np.asarray(conf, np.float32)
     c = c[np.isfinite(c)]
     if c.size == 0:
