@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import ivf.models
-from ivf.nn.confidence import support_confidence, texture, window_mass, with_texture
+from ivf.nn.confidence import box_mean, support_confidence, texture, window_mass, with_texture
 from tests.conftest import make_pair
 
 
@@ -49,6 +49,12 @@ def test_texture_support_by_hand():
     noise = 128 + torch.randn(1, 1, 64, 64, generator=torch.Generator().manual_seed(0)).expand(-1, 3, -1, -1)
     low = texture(noise, window=17, sigma=2.0)[..., 8:-8, 8:-8]  # std 1 grey level: half of sigma
     assert 0.4 < float(low.mean()) < 0.6
+
+
+def test_box_mean_is_the_two_dimensional_pool():
+    x = torch.rand(2, 3, 21, 30, generator=torch.Generator().manual_seed(1))
+    ref = torch.nn.functional.avg_pool2d(x, 9, stride=1, padding=4, count_include_pad=False)
+    assert torch.allclose(box_mean(x, 9), ref, atol=1e-6)
 
 
 def test_texture_scales_a_support_where_the_left_view_is_flat():

@@ -49,6 +49,14 @@ def support_confidence(logits: torch.Tensor, disp_px: torch.Tensor, stride: int,
     return to_full_resolution(window_mass(prob, disp_levels, radius), tuple(disp_px.shape[-2:]))
 
 
+def box_mean(x: torch.Tensor, window: int) -> torch.Tensor:
+    """Mean over the window x window box around each pixel, borders averaging only the pixels inside: B,C,H,W ->
+    B,C,H,W. Separable (a column pass, then a row pass): the same means as one 2-D pool at 2k instead of k^2 reads."""
+    k = window // 2
+    x = F.avg_pool2d(x, (window, 1), stride=1, padding=(k, 0), count_include_pad=False)
+    return F.avg_pool2d(x, (1, window), stride=1, padding=(0, k), count_include_pad=False)
+
+
 TEXTURE_WINDOW, TEXTURE_SIGMA = 17, 2.0  # px, grey levels (chosen as the module docstring says)
 
 
@@ -57,9 +65,8 @@ def texture(left: torch.Tensor, window: int = TEXTURE_WINDOW, sigma: float = TEX
     (0..255 scale), divided by `sigma` and clamped to [0, 1]. left: B,3,H,W 0..255 -> B,1,H,W. A surface without
     texture above `sigma` (the level of sensor noise on a plain wall) cannot be matched whatever a volume says."""
     grey = left.float().mean(1, keepdim=True)  # B,1,H,W
-    pool = dict(kernel_size=window, stride=1, padding=window // 2, count_include_pad=False)
-    mean = F.avg_pool2d(grey, **pool)
-    var = (F.avg_pool2d(grey * grey, **pool) - mean * mean).clamp_min(0.0)
+    mean, mean_sq = box_mean(torch.cat((grey, grey * grey), 1), window).split(1, 1)  # B,1,H,W each
+    var = (mean_sq - mean * mean).clamp_min(0.0)
     return (var.sqrt() / sigma).clamp(0.0, 1.0)
 
 
