@@ -70,3 +70,19 @@ def test_eval_settings_target_all_networks_or_one_model():
         build_models(["ivf"], settings=["mc:peaks=2"])
     with pytest.raises(UserError, match="no such setting"):
         build_models(["ivf"], settings=["ivf:nonsense=2"])
+
+
+def test_sgbm_takes_its_own_settings_and_refuses_a_network_one():
+    from ivf.evaluation.evaluate import build_models
+    from ivf.models import load
+
+    models, notes = build_models(["igev", "sgbm"], settings=["sgbm:num_disparities=192", "sgbm:block_size=7"])
+    cfg = models["sgbm"].config
+    assert (cfg.num_disparities, cfg.block_size) == (192, 7) and "sgbm: --set num_disparities=192 block_size=7" in notes
+    assert load("sgbm", settings=["num_disparities=none"]).config.num_disparities is None
+    with pytest.raises(UserError, match="multiple of 16"):
+        load("sgbm", settings=["num_disparities=100"])
+    with pytest.raises(UserError, match="no such setting"):
+        load("sgbm", settings=["fusion=4"])
+    with pytest.raises(UserError, match="only SGBM runs"):
+        build_models(["sgbm"], settings=["num_disparities=192"])

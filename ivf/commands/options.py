@@ -10,7 +10,8 @@ def add_set_argument(parser: argparse.ArgumentParser) -> None:
                         help="network config override, repeatable: e.g. --set fusion=4 --set input_mode=degraded "
                              "--set peaks=2 --set phase2_start=5 --set corr.backbone=convnext_atto; "
                              "with several models, "
-                             "MODEL:NAME=VALUE sets one model only")
+                             "MODEL:NAME=VALUE sets one model only; NAME=VALUE never sets SGBM, "
+                             "sgbm:NAME=VALUE does (e.g. sgbm:num_disparities=192)")
 
 
 def fmt_number(value: float | None, digits: int) -> str:

@@ -224,6 +224,9 @@ def build_models(names: Sequence[str], checkpoints: Mapping[str, str | Path] | N
         target, _ = _setting_target(text)
         if target is not None and target not in names:
             raise UserError(f"--set {text!r} names model {target!r}, which is not among {', '.join(names)}")
+        if target is None and all(n == "sgbm" for n in names):
+            raise UserError(f"--set {text!r} sets a network option and only SGBM runs: write sgbm:{text} for SGBM's "
+                            "own options (e.g. sgbm:num_disparities=192)")
     models: dict[str, Any] = {}
     notes: list[str] = []
     for name in names:
@@ -242,7 +245,7 @@ def build_models(names: Sequence[str], checkpoints: Mapping[str, str | Path] | N
         if own:
             notes.append(f"{name}: --set {' '.join(own)}")
         if name == "sgbm":
-            model = registry.load(name)
+            model = registry.load(name, settings=own)
         else:
             model = registry.load(name, checkpoint=ckpt, device=device, size=size, precision=precision,
                                   random_weights=ckpt is None, settings=own)

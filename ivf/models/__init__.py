@@ -57,7 +57,7 @@ def load(name: str, checkpoint: str | Path | None = None, device: str = "cpu", s
     if name == "sgbm":
         from ivf.models.sgbm import build_sgbm
 
-        return build_sgbm(**overrides)
+        return build_sgbm(settings, **overrides)
     if random_weights and checkpoint is not None:
         raise UserError("give either a checkpoint or random_weights=True, not both")
     from ivf.models.networks import build_network

@@ -47,6 +47,15 @@ def _convert(name: str, value: str, current: Any) -> Any:
     raise UserError(f"--set {name}={value}: not a valid {type(current).__name__} (now {current!r})")
 
 
+def _optional_example(annotation, value: str):
+    """For a field now None: None when VALUE is 'none', else an example value of the annotation's first type
+    ('int | None' -> 0) that `_convert` parses VALUE to (a plain string for other annotations)."""
+    if value.lower() == "none":
+        return None
+    first = str(annotation).split("|")[0].strip()
+    return {"int": 0, "float": 0.0, "bool": False}.get(first, "")
+
+
 def _settable(config) -> list[str]:
     out = []
     for f in fields(config):
@@ -71,7 +80,10 @@ def apply_settings(config, settings: Sequence[str]):
         if not known or (not group and is_dataclass(getattr(config, leaf))):
             raise UserError(f"--set {name}: {type(config).__name__} has no such setting; choose one of "
                             f"{', '.join(_settable(config))}")
-        new = _convert(name, value, getattr(holder, leaf))
+        current = getattr(holder, leaf)
+        if current is None:  # an optional field ('int | None'): its annotation says what VALUE must be
+            current = _optional_example(next(f.type for f in fields(holder) if f.name == leaf), value)
+        new = None if current is None else _convert(name, value, current)
         config = replace(config, **{group: replace(holder, **{leaf: new})}) if group else replace(
             config, **{leaf: new})
     return config

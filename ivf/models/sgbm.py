@@ -7,7 +7,7 @@ consistency (the right view's disparity from the mirrored pair), see `left_right
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 
 import cv2
@@ -173,13 +173,16 @@ def fill_invalid_rows(disp: np.ndarray) -> np.ndarray:
     return filled.astype(np.float32)
 
 
-def build_sgbm(**overrides) -> SGBMModel:
-    """The SGBM baseline; keyword overrides set SGBMConfig fields (e.g. block_size=7, mode="hh")."""
+def build_sgbm(settings: Sequence[str] = (), **overrides) -> SGBMModel:
+    """The SGBM baseline; keyword overrides set SGBMConfig fields (e.g. block_size=7, mode="hh"), then `settings`
+    ('NAME=VALUE' strings as `--set sgbm:NAME=VALUE` gives them, e.g. 'num_disparities=192')."""
+    from ivf.models.settings import apply_settings
+
     known = {f.name for f in fields(SGBMConfig)}
     unknown = sorted(set(overrides) - known)
     if unknown:
         raise UserError(f"unknown SGBM option(s) {', '.join(unknown)}: known are {', '.join(sorted(known))}")
-    return SGBMModel(SGBMConfig(**overrides))
+    return SGBMModel(apply_settings(SGBMConfig(**overrides), settings))
 
 
 def _to_uint8(img: torch.Tensor) -> np.ndarray:
