@@ -1,0 +1,91 @@
+"""Where do the networks lose sub-pixel precision to SGBM: at depth edges or inside smooth surfaces? Held-out
+synthetic scenes only (README "The finished networks", the precision gap).
+
+    .venv/bin/python tools/precision_by_region.py --data RUNS/synthval_235x304 [--models ivf,igev,sgbm]
+        [--factors 1,4] [--band 4] [--threads 2]
+
+Each valid ground-truth pixel is "edge" when a disparity step of more than 1 px lies within --band px of it
+(|GT(x) - GT(x')| over its 4-neighbours, dilated by a (2 band + 1)² box), else "interior"; occluded pixels
+(occlusion.png, where the scene has one) are counted apart. Per model and k it prints the median over scenes of
+each region's median error and of its bad-1 (%) — the median over scenes, because SGBM fails grossly on a few
+scenes and a mean would say only that — and each region's mean share of the pixels. SGBM searches the full
+192 px (`num_disparities=192`), as the networks do. The real scenes are never used.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+from train_small_models import held_out_arguments, held_out_pairs
+
+REGIONS = ("interior", "edge", "occluded")
+
+
+def regions(gt: np.ndarray, occluded: np.ndarray | None, band: int) -> dict[str, np.ndarray]:
+    """Boolean H,W masks of the valid GT pixels per region."""
+    import cv2
+
+    valid = np.isfinite(gt) & (gt > 0)
+    g = np.where(valid, gt, 0).astype(np.float32)
+    step = np.zeros(gt.shape, bool)
+    step[:, 1:] |= np.abs(np.diff(g, axis=1)) > 1
+    step[:, :-1] |= np.abs(np.diff(g, axis=1)) > 1
+    step[1:] |= np.abs(np.diff(g, axis=0)) > 1
+    step[:-1] |= np.abs(np.diff(g, axis=0)) > 1
+    near = cv2.dilate(step.astype(np.uint8), np.ones((2 * band + 1, 2 * band + 1), np.uint8)) > 0
+    occ = valid & (occluded if occluded is not None else np.zeros_like(valid))
+    return {"interior": valid & ~near & ~occ, "edge": valid & near & ~occ, "occluded": occ}
+
+
+def occlusion_mask(scene) -> np.ndarray | None:
+    """The scene folder's occlusion.png (non-zero = occluded in the right view), if it has one."""
+    import cv2
+
+    path = getattr(scene, "path", None)
+    if path is None or not (path / "occlusion.png").exists():
+        return None
+    return cv2.imread(str(path / "occlusion.png"), cv2.IMREAD_GRAYSCALE) > 0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    held_out_arguments(ap)
+    ap.add_argument("--models", default="ivf,igev,sgbm")
+    ap.add_argument("--band", type=int, default=4, help="px from a disparity step that count as its edge")
+    args = ap.parse_args()
+    import torch
+
+    import ivf.models
+    from ivf.evaluation.evaluate import predict_disparity
+
+    torch.set_num_threads(args.threads)
+    models = {n: ivf.models.load(n, settings=["num_disparities=192"] if n == "sgbm" else ()) for n in
+              args.models.split(",")}
+    # (model, k) -> region -> lists of per-scene median, bad-1, share
+    stats: dict[tuple[str, float], dict[str, list[tuple[float, float, float]]]] = {}
+    for scene, k, right in held_out_pairs(ap, args):
+        masks = regions(scene.disp, occlusion_mask(scene), args.band)
+        n_valid = sum(int(m.sum()) for m in masks.values())
+        for name, model in models.items():
+            disp, _, _ = predict_disparity(model, scene.left, right)
+            err = np.abs(disp - scene.disp)
+            cell = stats.setdefault((name, k), {r: [] for r in REGIONS})
+            for r, m in masks.items():
+                if m.sum() >= 100:  # a region of under 100 px says nothing about its median
+                    cell[r].append((float(np.median(err[m])), float((err[m] > 1).mean()), m.sum() / n_valid))
+    print(f"{args.data.name}: median over scenes of each region's median error px / bad-1 % (share of pixels); "
+          f"edge band {args.band} px; scenes with under 100 px in a region skip it")
+    print("| model | k | " + " | ".join(REGIONS) + " |\n|---|---|" + "---|" * len(REGIONS))
+    for (name, k), cell in stats.items():
+        cells = []
+        for r in REGIONS:
+            rows = np.array(cell[r]) if cell[r] else None
+            cells.append("–" if rows is None else f"{np.median(rows[:, 0]):.2f} / {100 * np.median(rows[:, 1]):.1f} "
+                                                 f"({100 * rows[:, 2].mean():.0f} %, {len(rows)} scenes)")
+        print(f"| {name} | {k:g} | " + " | ".join(cells) + " |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
