@@ -29,10 +29,13 @@ def regions(gt: np.ndarray, occluded: np.ndarray | None, band: int) -> dict[str,
     valid = np.isfinite(gt) & (gt > 0)
     g = np.where(valid, gt, 0).astype(np.float32)
     step = np.zeros(gt.shape, bool)
-    step[:, 1:] |= np.abs(np.diff(g, axis=1)) > 1
-    step[:, :-1] |= np.abs(np.diff(g, axis=1)) > 1
-    step[1:] |= np.abs(np.diff(g, axis=0)) > 1
-    step[:-1] |= np.abs(np.diff(g, axis=0)) > 1
+    # a step between two valid neighbours only (an unknown pixel is no edge)
+    across = (np.abs(np.diff(g, axis=1)) > 1) & valid[:, 1:] & valid[:, :-1]
+    down = (np.abs(np.diff(g, axis=0)) > 1) & valid[1:] & valid[:-1]
+    step[:, 1:] |= across
+    step[:, :-1] |= across
+    step[1:] |= down
+    step[:-1] |= down
     near = cv2.dilate(step.astype(np.uint8), np.ones((2 * band + 1, 2 * band + 1), np.uint8)) > 0
     occ = valid & (occluded if occluded is not None else np.zeros_like(valid))
     return {"interior": valid & ~near & ~occ, "edge": valid & near & ~occ, "occluded": occ}
