@@ -164,3 +164,13 @@ def test_infer_warns_about_a_swapped_pair(pair_dir, tmp_path, capsys):
     code, out, _ = _run(capsys, "infer", "--left", pair_dir / "left.png", "--right", pair_dir / "right.png",
                         "--model", "sgbm", "--out", tmp_path / "out2")
     assert code == 0 and "warning" not in out
+
+
+def test_infer_passes_set_to_sgbm(pair_dir, tmp_path, capsys):
+    args = ("infer", "--left", pair_dir / "left.png", "--right", pair_dir / "right.png", "--model", "sgbm")
+    code, _, err = _run(capsys, *args, "--out", tmp_path / "a", "--set", "num_disparities=32")
+    assert code == 0, err
+    code, _, err = _run(capsys, *args, "--out", tmp_path / "b", "--set", "num_disparities=30")
+    assert code == 2 and "multiple of 16" in err
+    code, _, err = _run(capsys, *args, "--out", tmp_path / "c", "--set", "fusion=4")
+    assert code == 2 and "SGBMConfig has no such setting" in err

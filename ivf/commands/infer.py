@@ -153,7 +153,7 @@ def _load_model(args):
         raise UserError(f"unknown model {name!r}: choose one of {', '.join(models.NAMES)}")
     checkpoint = args.checkpoint
     if name == "sgbm":
-        return models.load(name)
+        return models.load(name, settings=args.settings)  # SGBMConfig fields, e.g. num_disparities=192
     if checkpoint is None:
         checkpoint = models.default_checkpoint(name, size=args.size)
         if checkpoint is None:
