@@ -59,8 +59,7 @@ def make_step(name: str, size: str, batch: int, crop: tuple[int, int], iters: in
         with torch.no_grad(), torch.autocast("cpu", dtype=dtype, enabled=dtype is not None):
             net(left, right, iters=iters, left_degraded=left)
 
-    step.forward = forward
-    return model, step
+    return model, step, forward
 
 
 def main() -> None:
@@ -97,14 +96,14 @@ def main() -> None:
         args.precision = cpu_precision()
     torch.set_num_threads(args.threads)
     specs = [(s.split(":") + [""])[:3] for s in args.models.split(",")]
-    steps = {}
+    steps, forwards = {}, {}
     modes = {"fp32": [True], "bf16": [False], "both": [True, False]}[args.depthwise]
     compiles = {"off": [False], "on": [True], "both": [False, True]}[args.compile]
     for name, size, extra in specs:
         settings = tuple(x for x in extra.split(";") if x)
         for fp32 in modes:
             for compiled in compiles:
-                model, step = make_step(name, size, args.batch, tuple(args.crop), args.iters, args.precision,
+                model, step, forward = make_step(name, size, args.batch, tuple(args.crop), args.iters, args.precision,
                                         settings, depthwise_fp32=fp32, batchnorm=args.batchnorm, compiled=compiled)
                 label = size + (":" + extra if extra else "") + ("" if len(modes) == 1 else
                                                                  f" dw {'fp32' if fp32 else 'bf16'}")
@@ -113,6 +112,7 @@ def main() -> None:
                 if compiled:
                     print(f"{name}:{label}: first step (compile included) {warm:.0f} s", flush=True)
                 steps[(name, label)] = (step, sum(p.numel() for p in model.parameters()))
+                forwards[(name, label)] = forward
     times = {k: [] for k in steps}
     for _ in range(args.rounds):
         for k, (step, _) in steps.items():
@@ -133,7 +133,7 @@ def main() -> None:
         print(f"\nfp32 matrix multiply (2048x2048, {args.threads} threads): {rate:.0f} GFLOP/s")
         for (name, size), (step, _) in steps.items():
             count_flops(f"{name}:{size}", step, statistics.median(times[(name, size)]), rate)
-            flops_by_module(f"{name}:{size}", step.forward)
+            flops_by_module(f"{name}:{size}", forwards[(name, size)])
     if args.profile:
         for (name, size), (step, _) in steps.items():
             profile_step(f"{name}:{size}", step)

@@ -217,6 +217,15 @@ def load_scene(directory: str | Path, *, keep_gray: bool = False) -> Scene:
     return Scene(name=d.name, left=left, right=right, disp=disp, calib=calib, path=d, meta=meta)
 
 
+def read_occlusion(directory: str | Path | None) -> np.ndarray | None:
+    """H×W bool of a scene folder's occlusion.png (True: the left pixel is hidden in the right view; written by
+    ivf.data.corpus), or None when the folder has none."""
+    path = None if directory is None else Path(directory) / "occlusion.png"
+    if path is None or not path.is_file():
+        return None
+    return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) > 0
+
+
 def save_scene(directory: str | Path, scene: Scene) -> Path:
     """Write a Scene in the shared layout (grey images, i.e. 1-channel arrays, stay 1-channel)."""
     d = Path(directory)

@@ -221,3 +221,13 @@ def test_writing_an_image_to_an_unknown_extension_is_a_clear_error(tmp_path):
         write_image(tmp_path / "x.foo", np.zeros((4, 4), np.uint8))
     with pytest.raises(UserError, match="could not write"):
         write_kitti_disparity(tmp_path / "d.foo", np.ones((4, 4), np.float32))
+
+
+def test_read_occlusion_of_a_scene_folder(tmp_path):
+    from ivf.io import read_occlusion
+
+    assert read_occlusion(tmp_path) is None and read_occlusion(None) is None
+    occ = np.zeros((4, 6), np.uint8)
+    occ[1, 2:4] = 255
+    cv2.imwrite(str(tmp_path / "occlusion.png"), occ)
+    assert read_occlusion(tmp_path).tolist() == (occ > 0).tolist()

@@ -52,12 +52,11 @@ def disparity_bins(disp: np.ndarray, gt: np.ndarray, width: float, out_of_view: 
 def scene_masks(scene, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """(out of the right view: x − gt < 0, occluded: the generator's occlusion.png) at the valid pixels, or None
     when the scene has no occlusion.png."""
-    import cv2
+    from ivf.io import read_occlusion
 
-    path = None if scene.path is None else scene.path / "occlusion.png"
-    if path is None or not path.is_file():
+    occluded = read_occlusion(scene.path)  # H,W
+    if occluded is None:
         return None
-    occluded = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) > 0  # H,W
     x = np.broadcast_to(np.arange(scene.disp.shape[1], dtype=np.float32), scene.disp.shape)  # H,W
     return (x - scene.disp < 0)[valid], occluded[valid]
 

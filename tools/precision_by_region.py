@@ -26,7 +26,9 @@ def regions(gt: np.ndarray, occluded: np.ndarray | None, band: int) -> dict[str,
     """Boolean H,W masks of the valid GT pixels per region."""
     import cv2
 
-    valid = np.isfinite(gt) & (gt > 0)
+    from ivf.metrics import valid_mask
+
+    valid = valid_mask(gt)
     g = np.where(valid, gt, 0).astype(np.float32)
     step = np.zeros(gt.shape, bool)
     # a step between two valid neighbours only (an unknown pixel is no edge)
@@ -41,16 +43,6 @@ def regions(gt: np.ndarray, occluded: np.ndarray | None, band: int) -> dict[str,
     return {"interior": valid & ~near & ~occ, "edge": valid & near & ~occ, "occluded": occ}
 
 
-def occlusion_mask(scene) -> np.ndarray | None:
-    """The scene folder's occlusion.png (non-zero = occluded in the right view), if it has one."""
-    import cv2
-
-    path = getattr(scene, "path", None)
-    if path is None or not (path / "occlusion.png").exists():
-        return None
-    return cv2.imread(str(path / "occlusion.png"), cv2.IMREAD_GRAYSCALE) > 0
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     held_out_arguments(ap)
@@ -61,6 +53,7 @@ def main() -> int:
 
     import ivf.models
     from ivf.evaluation.evaluate import predict_disparity
+    from ivf.io import read_occlusion
 
     torch.set_num_threads(args.threads)
     models = {n: ivf.models.load(n, settings=["num_disparities=192"] if n == "sgbm" else ()) for n in
@@ -68,7 +61,7 @@ def main() -> int:
     # (model, k) -> region -> lists of per-scene median, bad-1, share
     stats: dict[tuple[str, float], dict[str, list[tuple[float, float, float]]]] = {}
     for scene, k, right in held_out_pairs(ap, args):
-        masks = regions(scene.disp, occlusion_mask(scene), args.band)
+        masks = regions(scene.disp, read_occlusion(scene.path), args.band)
         n_valid = sum(int(m.sum()) for m in masks.values())
         for name, model in models.items():
             disp, _, _ = predict_disparity(model, scene.left, right)
