@@ -6,10 +6,13 @@ synthetic scenes only (README "The finished networks", the precision gap).
 
 Each valid ground-truth pixel is "edge" when a disparity step of more than 1 px lies within --band px of it
 (|GT(x) - GT(x')| over its 4-neighbours, dilated by a (2 band + 1)² box), else "interior"; occluded pixels
-(occlusion.png, where the scene has one) are counted apart. Per model and k it prints the median over scenes of
+(occlusion.png, where the scene has one) are counted apart; "all" is every valid pixel. Per model and k it prints
+the median over scenes of
 each region's median error and of its bad-1 (%) — the median over scenes, because SGBM fails grossly on a few
-scenes and a mean would say only that — and each region's mean share of the pixels. SGBM searches the full
-192 px (`num_disparities=192`), as the networks do. The real scenes are never used.
+scenes and a mean would say only that — and each region's mean share of the pixels; then, with sgbm among the
+models, in how many scenes each network's whole-image median error is lower than SGBM's, and the set's ground-truth
+disparity distribution (percentiles over all valid pixels; the largest disparity as a share of the image width).
+SGBM searches the full 192 px (`num_disparities=192`), as the networks do. The real scenes are never used.
 """
 from __future__ import annotations
 
@@ -19,7 +22,7 @@ import sys
 import numpy as np
 from train_small_models import held_out_arguments, held_out_pairs
 
-REGIONS = ("interior", "edge", "occluded")
+REGIONS = ("all", "interior", "edge", "occluded")
 
 
 def regions(gt: np.ndarray, occluded: np.ndarray | None, band: int) -> dict[str, np.ndarray]:
@@ -60,9 +63,14 @@ def main() -> int:
               args.models.split(",")}
     # (model, k) -> region -> lists of per-scene median, bad-1, share
     stats: dict[tuple[str, float], dict[str, list[tuple[float, float, float]]]] = {}
+    medians: dict[tuple[str, float], dict[str, float]] = {}  # (model, k) -> scene -> whole-image median error
+    gt_values, gt_reach = {}, {}  # scene -> its valid GT disparities; its largest one / image width
     for scene, k, right in held_out_pairs(ap, args):
         masks = regions(scene.disp, read_occlusion(scene.path), args.band)
-        n_valid = sum(int(m.sum()) for m in masks.values())
+        masks["all"] = masks["interior"] | masks["edge"] | masks["occluded"]
+        n_valid = int(masks["all"].sum())
+        gt_values[scene.name] = scene.disp[masks["all"]]
+        gt_reach[scene.name] = float(gt_values[scene.name].max()) / scene.disp.shape[1] if n_valid else 0.0
         for name, model in models.items():
             disp, _, _ = predict_disparity(model, scene.left, right)
             err = np.abs(disp - scene.disp)
@@ -70,6 +78,8 @@ def main() -> int:
             for r, m in masks.items():
                 if m.sum() >= 100:  # a region of under 100 px says nothing about its median
                     cell[r].append((float(np.median(err[m])), float((err[m] > 1).mean()), m.sum() / n_valid))
+            if n_valid:
+                medians.setdefault((name, k), {})[scene.name] = float(np.median(err[masks["all"]]))
     print(f"{args.data.name}: median over scenes of each region's median error px / bad-1 % (share of pixels); "
           f"edge band {args.band} px; scenes with under 100 px in a region skip it")
     print("| model | k | " + " | ".join(REGIONS) + " |\n|---|---|" + "---|" * len(REGIONS))
@@ -80,6 +90,16 @@ def main() -> int:
             cells.append("–" if rows is None else f"{np.median(rows[:, 0]):.2f} / {100 * np.median(rows[:, 1]):.1f} "
                                                  f"({100 * rows[:, 2].mean():.0f} %, {len(rows)} scenes)")
         print(f"| {name} | {k:g} | " + " | ".join(cells) + " |", flush=True)
+    for (name, k), by_scene in medians.items():
+        ref = medians.get(("sgbm", k))
+        if name != "sgbm" and ref:
+            lower = sum(by_scene[sc] < ref[sc] for sc in ref if sc in by_scene)
+            print(f"{name}, k = {k:g}: whole-image median error lower than SGBM's in {lower} of {len(ref)} scenes")
+    gt = np.concatenate(list(gt_values.values()))
+    p5, p50, p95 = np.percentile(gt, [5, 50, 95])
+    print(f"ground-truth disparity over {len(gt_values)} scenes: 5 / 50 / 95th percentile {p5:.1f} / {p50:.1f} / "
+          f"{p95:.1f} px, largest {gt.max():.1f} px; largest per scene as a share of its width: up to "
+          f"{100 * max(gt_reach.values()):.0f} %")
     return 0
 
 
