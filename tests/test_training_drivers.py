@@ -396,3 +396,23 @@ def test_a_finished_run_promoted_out_of_the_milestones_continues_from_its_shippe
     assert not tr2.committed("ivf", milestones).is_file()  # neither: the run starts from scratch
     other = tmp_path / "elsewhere"  # a folder the user named: only what is in it
     assert tr2.committed("mc+a", other) == other / "mca_small.pt"
+
+
+def test_the_ablation_report_gives_each_set_and_the_precision_target(tmp_path):
+    import json
+
+    import recipe_ablation as ra
+
+    run = tmp_path / "abl" / "gru2_corr"
+    run.mkdir(parents=True)
+    save_training_state(run, {"step": 1250})
+    rows = [{"model": "ivf", "factor": k, "color": "gray", "epe": 5.0 + k, "d1": 30.0, "median": 1.25 * k,
+             "bad1": 40.0 + k} for k in (1.0, 4.0)]
+    (run / "score_synth48.json").write_text(json.dumps({"results": [], "summary": rows}))
+    sets = {"synth48": tmp_path / "a", "synthreal48": tmp_path / "b"}
+    table = ra.report(tmp_path, ["gru2_corr"], sets, 1250, folder="abl").splitlines()
+    assert table[0].split(" | ")[-1] == "synth48 k=1 median / bad-1 |"
+    cells = [c.strip() for c in table[2].strip("|").split("|")]
+    assert cells[2] == "1250/1250"
+    # synth48 k=1, k=4; synthreal48 unscored; then the plain set's k = 1 median / bad-1
+    assert cells[3:] == ["6.00 / 30.0", "9.00 / 30.0", "–", "–", "1.25 / 41.0"]

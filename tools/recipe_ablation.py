@@ -101,24 +101,35 @@ def score(name: str, run: Path, sets: dict[str, Path], steps: int, threads: int)
             print(f"[recipe_ablation] warning: scoring {name} on {set_name} failed", flush=True)
 
 
-def _cell(path: Path, model: str, factor: str) -> str:
+def _row(path: Path, model: str, factor: str) -> dict | None:
+    """The grey-right summary row of `model` at `factor` in an `ivf eval` JSON (None when absent)."""
     if not path.exists():
-        return "–"
+        return None
     summary = json.loads(path.read_text())["summary"]
-    row = next((r for r in summary if r["model"] == model and float(r["factor"]) == float(factor)
-                and r["color"] == "gray"), None)
-    return "–" if row is None else f"{row['epe']:.2f} / {row['d1']:.1f}"
+    return next((r for r in summary if r["model"] == model and float(r["factor"]) == float(factor)
+                 and r["color"] == "gray"), None)
+
+
+def _cell(path: Path, model: str, factor: str, keys: tuple[str, str] = ("epe", "d1")) -> str:
+    """`keys` of that row as "A / B" (px, %), "–" when absent."""
+    row = _row(path, model, factor)
+    return "–" if row is None or row.get(keys[0]) is None else f"{row[keys[0]]:.2f} / {row[keys[1]]:.1f}"
 
 
 def report(root: Path, names: list[str], sets: dict[str, Path], steps: int, folder: str = "ablation") -> str:
-    """Markdown table: variant, change, steps trained, EPE / D1 % at k = 1 and 4 on each held-out set."""
+    """Markdown table: variant, change, steps trained, EPE / D1 % at k = 1 and 4 on each held-out set, then the
+    precision target (README "The precision gap"): mean over the first set's scenes of their median error px /
+    bad-1 % at k = 1."""
+    first = next(iter(sets))
     head = ["variant", "change", "steps"] + [f"{s} k={k}" for s in sets for k in ("1", "4")]
+    head.append(f"{first} k=1 median / bad-1")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name in names:
         run = root / folder / name
         args = VARIANTS[name][1]
         model = args[args.index("--model") + 1]
         cells = [_cell(run / f"score_{s}.json", model, k) for s in sets for k in ("1", "4")]
+        cells.append(_cell(run / f"score_{first}.json", model, "1", ("median", "bad1")))
         lines.append("| " + " | ".join([name, VARIANTS[name][0], f"{current_step(run)}/{steps}"] + cells) + " |")
     return "\n".join(lines)
 
