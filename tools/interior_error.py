@@ -27,7 +27,7 @@ import argparse
 import sys
 
 import numpy as np
-from precision_by_region import regions
+from precision_by_region import held_out_models, regions
 from train_small_models import held_out_arguments, held_out_pairs
 
 BINS = 8
@@ -43,13 +43,15 @@ def frac_histogram(d: np.ndarray, q: float) -> np.ndarray:
 
 
 def surface_mean(e: np.ndarray, mask: np.ndarray, window: int) -> np.ndarray:
-    """e averaged over the window x window box of `mask` pixels around each pixel (H,W; 0 outside mask)."""
-    import cv2
+    """e averaged over the window x window box of `mask` pixels around each pixel (H,W; 0 outside mask): the box
+    mean of e on the mask over the box mean of the mask (ivf.nn.confidence.box_mean; their border counts cancel)."""
+    import torch
 
-    w = mask.astype(np.float32)
-    num = cv2.boxFilter(np.where(mask, e, 0).astype(np.float32), -1, (window, window), normalize=False)
-    den = cv2.boxFilter(w, -1, (window, window), normalize=False)
-    return np.where(mask, num / np.maximum(den, 1), 0)
+    from ivf.nn.confidence import box_mean
+
+    both = torch.from_numpy(np.stack([np.where(mask, e, 0), mask]).astype(np.float32))[None]  # 1,2,H,W
+    num, den = box_mean(both, window)[0].numpy()
+    return np.where(mask, num / np.maximum(den, 1e-6), 0)
 
 
 def scene_stats(disp: np.ndarray, gt: np.ndarray, mask: np.ndarray, window: int) -> dict[str, float]:
@@ -81,8 +83,7 @@ def main() -> int:
     from ivf.io import read_occlusion
 
     torch.set_num_threads(args.threads)
-    models = {n: ivf.models.load(n, settings=["num_disparities=192"] if n == "sgbm" else ()) for n in
-              args.models.split(",") if n}
+    models = held_out_models(args.models)
     for item in args.checkpoint:
         label, _, spec = item.partition("=")
         model, _, path = spec.partition(":")

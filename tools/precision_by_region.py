@@ -46,6 +46,14 @@ def regions(gt: np.ndarray, occluded: np.ndarray | None, band: int) -> dict[str,
     return {"interior": valid & ~near & ~occ, "edge": valid & near & ~occ, "occluded": occ}
 
 
+def held_out_models(names: str) -> dict:
+    """The shipped models of a comma-separated list by name, SGBM searching the full 192 px (as the networks do)."""
+    import ivf.models
+
+    return {n: ivf.models.load(n, settings=["num_disparities=192"] if n == "sgbm" else ()) for n in names.split(",")
+            if n}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     held_out_arguments(ap)
@@ -54,13 +62,11 @@ def main() -> int:
     args = ap.parse_args()
     import torch
 
-    import ivf.models
     from ivf.evaluation.evaluate import predict_disparity
     from ivf.io import read_occlusion
 
     torch.set_num_threads(args.threads)
-    models = {n: ivf.models.load(n, settings=["num_disparities=192"] if n == "sgbm" else ()) for n in
-              args.models.split(",")}
+    models = held_out_models(args.models)
     # (model, k) -> region -> lists of per-scene median, bad-1, share
     stats: dict[tuple[str, float], dict[str, list[tuple[float, float, float]]]] = {}
     medians: dict[tuple[str, float], dict[str, float]] = {}  # (model, k) -> scene -> whole-image median error

@@ -101,18 +101,14 @@ def score(name: str, run: Path, sets: dict[str, Path], steps: int, threads: int)
             print(f"[recipe_ablation] warning: scoring {name} on {set_name} failed", flush=True)
 
 
-def _row(path: Path, model: str, factor: str) -> dict | None:
-    """The grey-right summary row of `model` at `factor` in an `ivf eval` JSON (None when absent)."""
-    if not path.exists():
-        return None
-    summary = json.loads(path.read_text())["summary"]
-    return next((r for r in summary if r["model"] == model and float(r["factor"]) == float(factor)
-                 and r["color"] == "gray"), None)
-
-
 def _cell(path: Path, model: str, factor: str, keys: tuple[str, str] = ("epe", "d1")) -> str:
-    """`keys` of that row as "A / B" (px, %), "–" when absent."""
-    row = _row(path, model, factor)
+    """`keys` of the grey-right summary row of `model` at `factor` in an `ivf eval` JSON as "A / B" (px, %), "–"
+    when absent."""
+    if not path.exists():
+        return "–"
+    summary = json.loads(path.read_text())["summary"]
+    row = next((r for r in summary if r["model"] == model and float(r["factor"]) == float(factor)
+                and r["color"] == "gray"), None)
     return "–" if row is None or row.get(keys[0]) is None else f"{row[keys[0]]:.2f} / {row[keys[1]]:.1f}"
 
 
