@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 import train_small_models as tsm  # noqa: E402
 
@@ -416,3 +418,41 @@ def test_the_ablation_report_gives_each_set_and_the_precision_target(tmp_path):
     assert cells[2] == "1250/1250"
     # synth48 k=1, k=4; synthreal48 unscored; then the plain set's k = 1 median / bad-1
     assert cells[3:] == ["6.00 / 30.0", "9.00 / 30.0", "–", "–", "1.25 / 41.0"]
+
+
+def test_the_fine_tune_variants_start_from_every_tensor_of_the_shipped_ivf_small():
+    import recipe_ablation as ra
+
+    import ivf.models
+    from ivf.models.checkpoint import read_checkpoint, warm_start
+    from ivf.models.settings import parse_setting
+
+    for name in ("ft", "ft_real"):
+        args = ra.VARIANTS[name][1]
+        assert args[args.index("--init") + 1] == ra.SHIPPED_IVF and args[args.index("--lr") + 1] == "1e-4"
+    args = ra.VARIANTS["ft"][1]
+    settings = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
+    assert all(parse_setting(s) for s in settings)
+    model = ivf.models.load("ivf", size="small", random_weights=True, settings=settings)
+    report = warm_start(model, read_checkpoint(ra.SHIPPED_IVF).state_dict)
+    # a fine-tune that started partly from random weights would not be the shipped network fine-tuned
+    assert set(report["loaded"]) == set(model.state_dict()) and not report["skipped"]
+    assert "corpus:{root}/corpus_real_235x304*4" in ra.VARIANTS["ft_real"][1][-1]
+
+
+def test_a_warm_start_round_reports_its_start_first_and_refuses_mixed_rounds(tmp_path):
+    import json
+
+    import recipe_ablation as ra
+
+    start = tmp_path / "abl" / "start"
+    start.mkdir(parents=True)
+    rows = [{"model": "ivf", "factor": 1.0, "color": "gray", "epe": 2.5, "d1": 10.0, "median": 0.5, "bad1": 20.0}]
+    (start / "score_synth48.json").write_text(json.dumps({"results": [], "summary": rows}))
+    table = ra.report(tmp_path, ["ft", "ft_real"], {"synth48": tmp_path / "a"}, 800, folder="abl").splitlines()
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in table[2:]]
+    assert [c[0] for c in cells] == ["start", "ft", "ft_real"]
+    assert cells[0][2:] == ["0", "2.50 / 10.0", "–", "0.50 / 20.0"] and cells[1][2:] == ["0/800", "–", "–", "–"]
+    assert ra.start_of(["ft", "ft_real"]) == ra.SHIPPED_IVF and ra.start_of(["gru2_corr"]) is None
+    with pytest.raises(ValueError, match="mix warm starts"):
+        ra.start_of(["ft", "gru2_corr"])  # a fine-tune and a run from scratch are not one comparison

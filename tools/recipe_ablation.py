@@ -56,6 +56,13 @@ VARIANTS["photo_data"] = ("recipe2_lr4e-4 + half the data textured also with 60 
 # lookup, the GEV plus the all-pairs correlation of the concatenation features, instead of the GEV alone
 VARIANTS["gru2_corr"] = ("recipe2_lr4e-4 + GRU2 looks up the all-pairs correlation too, as IGEV (gru2_corr)",
                          RECIPE2 + ["--lr", "4e-4", "--set", "gru2_corr=true"])
+# round 4 (warm starts: short runs from scratch cannot see sub-pixel effects, round 3): the shipped 30,000-step
+# ivf_small fine-tuned over --steps at a quarter of its peak lr, on the same corpus or half from realistic scenes
+SHIPPED_IVF = str(Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / "ivf_small.pt")
+FINE_TUNE = RECIPE2 + ["--init", SHIPPED_IVF, "--lr", "1e-4"]
+VARIANTS["ft"] = ("the shipped 30,000-step ivf_small fine-tuned (recipe2, peak lr 1e-4)", FINE_TUNE)
+VARIANTS["ft_real"] = ("ft + half the data from realistic scenes (--style real)",
+                       FINE_TUNE + ["--data", "corpus:{root}/corpus_235x304,corpus:{root}/corpus_real_235x304*4"])
 DEFAULT_VARIANTS = "base,bn_train,sep_corr,lr4e-4,real_data"
 # the realistic corpus and held-out set (seeds apart from the plain corpus 0..19,999 and held-out 1,000,000..)
 REAL_CORPUS = ["--style", "real", "--count", "5000", "--height", "235", "--width", "304", "--first-seed", "100000"]
@@ -86,19 +93,34 @@ def recipe(steps: int) -> list[str]:
             "--log-every", "10"]
 
 
-def score(name: str, run: Path, sets: dict[str, Path], steps: int, threads: int) -> None:
-    """`ivf eval` of the run's final weights on each held-out set (skipped when that score exists)."""
-    model_args = VARIANTS[name][1]
-    model = model_args[model_args.index("--model") + 1]
-    ckpt = run / f"model_step{steps:06d}.pt"
+def start_of(names: list[str]) -> str | None:
+    """The --init checkpoint the variants warm-start from (None: they train from scratch); one per round, so that
+    its own score is the row every fine-tune is compared with."""
+    warm = [n for n in names if "--init" in VARIANTS[n][1]]
+    inits = {VARIANTS[n][1][VARIANTS[n][1].index("--init") + 1] for n in warm}
+    if warm and (len(warm) != len(names) or len(inits) > 1):
+        raise ValueError(f"variants {', '.join(names)} mix warm starts and runs from scratch, or several starts: "
+                         "run them as separate rounds (--folder)")
+    return next(iter(inits), None)
+
+
+def _model_of(name: str) -> str:
+    args = VARIANTS[name][1]
+    return args[args.index("--model") + 1]
+
+
+def score(model: str, ckpt: Path, out_dir: Path, sets: dict[str, Path], threads: int) -> None:
+    """`ivf eval` of one checkpoint on each held-out set into OUT_DIR/score_<set>.json (skipped when that score
+    exists or the checkpoint does not)."""
     for set_name, folder in sets.items():
-        out = run / f"score_{set_name}.json"
+        out = out_dir / f"score_{set_name}.json"
         if out.exists() or not ckpt.exists():
             continue
+        out_dir.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, "-m", "ivf.cli", "eval", "--data", str(folder), "--models", model, "--checkpoint",
                f"{model}={ckpt}", "--threads", str(threads), "--json", str(out), "--no-progress"] + EVAL
         if subprocess.run(cmd).returncode != 0:
-            print(f"[recipe_ablation] warning: scoring {name} on {set_name} failed", flush=True)
+            print(f"[recipe_ablation] warning: scoring {ckpt} on {set_name} failed", flush=True)
 
 
 def _cell(path: Path, model: str, factor: str, keys: tuple[str, str] = ("epe", "d1")) -> str:
@@ -115,18 +137,24 @@ def _cell(path: Path, model: str, factor: str, keys: tuple[str, str] = ("epe", "
 def report(root: Path, names: list[str], sets: dict[str, Path], steps: int, folder: str = "ablation") -> str:
     """Markdown table: variant, change, steps trained, EPE / D1 % at k = 1 and 4 on each held-out set, then the
     precision target (README "The precision gap"): mean over the first set's scenes of their median error px /
-    bad-1 % at k = 1."""
+    bad-1 % at k = 1. Warm-started variants get their start's row first (its weights scored as they are)."""
     first = next(iter(sets))
     head = ["variant", "change", "steps"] + [f"{s} k={k}" for s in sets for k in ("1", "4")]
     head.append(f"{first} k=1 median / bad-1")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name in names:
-        run = root / folder / name
-        args = VARIANTS[name][1]
-        model = args[args.index("--model") + 1]
+
+    def row(label: str, change: str, trained: str, run: Path, model: str) -> str:
         cells = [_cell(run / f"score_{s}.json", model, k) for s in sets for k in ("1", "4")]
         cells.append(_cell(run / f"score_{first}.json", model, "1", ("median", "bad1")))
-        lines.append("| " + " | ".join([name, VARIANTS[name][0], f"{current_step(run)}/{steps}"] + cells) + " |")
+        return "| " + " | ".join([label, change, trained] + cells) + " |"
+
+    start = start_of(names)
+    if start is not None:
+        lines.append(row("start", f"the --init weights ({Path(start).name}) as they are", "0",
+                         root / folder / "start", _model_of(names[0])))
+    for name in names:
+        run = root / folder / name
+        lines.append(row(name, VARIANTS[name][0], f"{current_step(run)}/{steps}", run, _model_of(name)))
     return "\n".join(lines)
 
 
@@ -147,6 +175,10 @@ def main() -> int:
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
         ap.error(f"unknown variant(s) {', '.join(unknown)}: choose from {', '.join(VARIANTS)}")
+    try:
+        start_of(names)
+    except ValueError as e:
+        ap.error(str(e))
     sets = {"synth48": args.root / "synthval_235x304", "synthreal48": args.root / "synthreal_235x304"}
     sets.update({k: Path(v) for k, _, v in (item.partition("=") for item in args.sets.split(",") if item)})
     if not args.report:
@@ -164,8 +196,11 @@ def main() -> int:
         own = {n: [a.replace("{root}", str(args.root)) for a in VARIANTS[n][1]] for n in names}
         if train_round_robin(runs, args.steps, args.chunk, base, run_args=own, recipe_of=recipe) != 0:
             return 1
+        start = start_of(names)
+        if start is not None:
+            score(_model_of(names[0]), Path(start), args.root / args.folder / "start", sets, args.threads)
         for n in names:
-            score(n, runs[n], sets, args.steps, args.threads)
+            score(_model_of(n), runs[n] / f"model_step{args.steps:06d}.pt", runs[n], sets, args.threads)
     table = report(args.root, names, sets, args.steps, args.folder)
     print(table)
     if args.markdown:
