@@ -129,8 +129,10 @@ def main() -> None:
         print(f"{name + ':' + size:<50}{steps[(name, size)][1] / 1e6:>9.2f}M{med:>10.2f}{min(ts):>8.2f}"
               f"{max(ts):>8.2f}{ratio:>14}")
     if args.flops:
-        rate = matmul_rate()
-        print(f"\nfp32 matrix multiply (2048x2048, {args.threads} threads): {rate:.0f} GFLOP/s")
+        dtype = torch.bfloat16 if args.precision == "bf16" else torch.float32  # the dtype the step's convs run in
+        rate = matmul_rate(dtype=dtype)
+        print(f"\n{str(dtype).removeprefix('torch.')} matrix multiply (2048x2048, {args.threads} threads): "
+              f"{rate:.0f} GFLOP/s")
         for (name, size), (step, _) in steps.items():
             count_flops(f"{name}:{size}", step, statistics.median(times[(name, size)]), rate)
             flops_by_module(f"{name}:{size}", forwards[(name, size)])
@@ -139,9 +141,10 @@ def main() -> None:
             profile_step(f"{name}:{size}", step)
 
 
-def matmul_rate(n: int = 2048, reps: int = 10) -> float:
-    """GFLOP/s of an fp32 n x n matrix multiply: what this host's convolution kernels could reach at best."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
+def matmul_rate(n: int = 2048, reps: int = 10, dtype: torch.dtype = torch.float32) -> float:
+    """GFLOP/s of an n x n matrix multiply in `dtype` (the step's autocast dtype): what this host's convolution
+    kernels could reach at best."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     a @ b
     t = time.perf_counter()
     for _ in range(reps):

@@ -456,3 +456,24 @@ def test_a_warm_start_round_reports_its_start_first_and_refuses_mixed_rounds(tmp
     assert ra.start_of(["ft", "ft_real"]) == ra.SHIPPED_IVF and ra.start_of(["gru2_corr"]) is None
     with pytest.raises(ValueError, match="mix warm starts"):
         ra.start_of(["ft", "gru2_corr"])  # a fine-tune and a run from scratch are not one comparison
+
+
+def test_the_paired_table_compares_each_fine_tune_with_its_start_scene_by_scene(tmp_path):
+    import json
+
+    import recipe_ablation as ra
+
+    def write(folder: str, epes: list[float]) -> None:
+        run = tmp_path / "abl" / folder
+        run.mkdir(parents=True)
+        rows = [{"model": "ivf", "scene": f"s{i}", "factor": 1.0, "color": "gray", "epe": e}
+                for i, e in enumerate(epes)]
+        rows.append({"model": "ivf", "scene": "s0", "factor": 1.0, "color": "rgb", "epe": 99.0})  # not grey: ignored
+        (run / "score_synth48.json").write_text(json.dumps({"results": rows, "summary": []}))
+
+    write("start", [1.0, 2.0, 3.0])
+    write("ft", [1.5, 1.0, 2.0])  # one scene worse by 0.5, two better by 1.0
+    table = ra.paired(tmp_path, ["ft", "ft_real"], {"synth48": tmp_path / "a"}, folder="abl").splitlines()
+    assert len(table) == 3  # ft_real has no scores: no row
+    assert [c.strip() for c in table[2].strip("|").split("|")] == ["ft", "synth48 k=1", "2 / 3", "-1.000", "-0.500",
+                                                                     "-1.00"]

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -158,6 +159,35 @@ def report(root: Path, names: list[str], sets: dict[str, Path], steps: int, fold
     return "\n".join(lines)
 
 
+def _per_scene(path: Path, model: str) -> dict[tuple[str, float], float]:
+    """(scene, factor) -> EPE of `model`'s grey-right rows in an `ivf eval` JSON (empty when absent)."""
+    if not path.exists():
+        return {}
+    rows = json.loads(path.read_text())["results"]
+    return {(r["scene"], float(r["factor"])): r["epe"] for r in rows if r["model"] == model and r["color"] == "gray"}
+
+
+def paired(root: Path, names: list[str], sets: dict[str, Path], folder: str = "ablation") -> str:
+    """Markdown table of each warm-started variant against its start, scene by scene: in how many scenes its EPE
+    is lower, the median and the mean of the per-scene differences (px; negative: the variant better), and the
+    largest gain. A mean that moves while the median does not is a few scenes, not the typical one."""
+    start = root / folder / "start"
+    lines = ["| variant | set k | scenes better | median diff | mean diff | largest gain |", "|---" * 6 + "|"]
+    for name in names:
+        model = _model_of(name)
+        for s in sets:
+            ref, own = _per_scene(start / f"score_{s}.json", model), _per_scene(root / folder / name /
+                                                                               f"score_{s}.json", model)
+            for k in sorted({f for _, f in ref}):
+                diffs = [own[key] - ref[key] for key in ref if key[1] == k and key in own]
+                if not diffs:
+                    continue
+                better = sum(d < 0 for d in diffs)
+                lines.append(f"| {name} | {s} k={k:g} | {better} / {len(diffs)} | {statistics.median(diffs):+.3f} | "
+                             f"{statistics.fmean(diffs):+.3f} | {min(diffs):+.2f} |")
+    return "\n".join(lines)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", required=True, type=Path, help="RUNS: corpus, held-out sets and ablation/<variant>")
@@ -202,6 +232,8 @@ def main() -> int:
         for n in names:
             score(_model_of(n), runs[n] / f"model_step{args.steps:06d}.pt", runs[n], sets, args.threads)
     table = report(args.root, names, sets, args.steps, args.folder)
+    if start_of(names) is not None:
+        table += "\n\nScene by scene against the start:\n\n" + paired(args.root, names, sets, args.folder)
     print(table)
     if args.markdown:
         args.markdown.write_text(table + "\n")

@@ -168,7 +168,8 @@ class Trainer:
             self.say(f"no training state in {self.out}: continuing from {cfg.continue_from} at step "
                      f"{prior['step']} (AdamW moments and random states start afresh)")
         elif cfg.resume:
-            self.say(f"no training state in {self.out}: starting from scratch")
+            start = f"warm-starting from --init {cfg.init}" if cfg.init else "starting from scratch"
+            self.say(f"no training state in {self.out}: step 0, {start}")
         return prior
 
     def _load_prior(self, prior: dict[str, Any]) -> None:
