@@ -334,6 +334,24 @@ def test_gru2_corr_adds_the_all_pairs_correlation_to_gru2_lookup(monkeypatch):
         assert all(p.grad is not None and p.grad.any() for p in model.update_block.encoder.parameters())
 
 
+def test_ivf_weights_widened_for_gru2_corr_compute_the_same_disparity():
+    from ivf.models.checkpoint import warm_start
+    from ivf.models.ivf_astereo import GRU2_COST_KEY, add_gru2_corr
+
+    left, right, _ = pair()
+    plain, widened = tiny("ivf").eval(), tiny("ivf", gru2_corr=True).eval()
+    source = plain.state_dict()
+    state = add_gru2_corr(source, widened.config)
+    assert state[GRU2_COST_KEY].shape == widened.state_dict()[GRU2_COST_KEY].shape != source[GRU2_COST_KEY].shape
+    report = warm_start(widened, state)
+    assert set(report["loaded"]) == set(widened.state_dict()) and not report["skipped"]
+    with torch.no_grad():
+        a, b = plain(left, right, iters=3).disparity, widened(left, right, iters=3).disparity
+    assert torch.allclose(a, b, atol=1e-4)  # the correlation taps start at zero weight: the same function
+    assert add_gru2_corr(source, plain.config) is source  # without gru2_corr: nothing to widen
+    assert add_gru2_corr(state, widened.config) is state  # already widened
+
+
 @pytest.mark.parametrize("name", ["ivf", "igev", "mc", "mc+a"])
 def test_small_configs_run_at_their_training_iterations(name):
     # a checkpoint straight from `ivf train --size small` evaluates at 8, as the shipped ones do; full size

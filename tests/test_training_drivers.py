@@ -422,21 +422,26 @@ def test_the_ablation_report_gives_each_set_and_the_precision_target(tmp_path):
 
 def test_the_fine_tune_variants_start_from_every_tensor_of_the_shipped_ivf_small():
     import recipe_ablation as ra
+    import torch
 
-    import ivf.models
-    from ivf.models.checkpoint import read_checkpoint, warm_start
-    from ivf.models.settings import parse_setting
+    from ivf.models.checkpoint import read_checkpoint
+    from ivf.models.ivf_astereo import GRU2_COST_KEY
+    from ivf.training.components import init_model
+    from ivf.training.config import TrainConfig
 
-    for name in ("ft", "ft_real"):
+    shipped = read_checkpoint(ra.SHIPPED_IVF).state_dict
+    for name in ("ft", "ft_real", "ft_gru2corr"):
         args = ra.VARIANTS[name][1]
         assert args[args.index("--init") + 1] == ra.SHIPPED_IVF and args[args.index("--lr") + 1] == "1e-4"
-    args = ra.VARIANTS["ft"][1]
-    settings = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
-    assert all(parse_setting(s) for s in settings)
-    model = ivf.models.load("ivf", size="small", random_weights=True, settings=settings)
-    report = warm_start(model, read_checkpoint(ra.SHIPPED_IVF).state_dict)
-    # a fine-tune that started partly from random weights would not be the shipped network fine-tuned
-    assert set(report["loaded"]) == set(model.state_dict()) and not report["skipped"]
+        settings = tuple(args[i + 1] for i, a in enumerate(args) if a == "--set")
+        config = TrainConfig(model="ivf", data="unused", steps=1, out="unused", init=ra.SHIPPED_IVF,
+                             settings=settings)
+        own = init_model(config, torch.device("cpu"), warm_start=True).state_dict()
+        # a fine-tune that started partly from random weights would not be the shipped network fine-tuned
+        assert set(own) == set(shipped), name
+        same = [k for k in own if own[k].shape == shipped[k].shape and torch.equal(own[k], shipped[k].to(own[k]))]
+        widened = name == "ft_gru2corr"
+        assert set(own) - set(same) == ({GRU2_COST_KEY} if widened else set()), name
     assert "corpus:{root}/corpus_real_235x304*4" in ra.VARIANTS["ft_real"][1][-1]
 
 

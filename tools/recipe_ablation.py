@@ -64,6 +64,10 @@ FINE_TUNE = RECIPE2 + ["--init", SHIPPED_IVF, "--lr", "1e-4"]
 VARIANTS["ft"] = ("the shipped 30,000-step ivf_small fine-tuned (recipe2, peak lr 1e-4)", FINE_TUNE)
 VARIANTS["ft_real"] = ("ft + half the data from realistic scenes (--style real)",
                        FINE_TUNE + ["--data", "corpus:{root}/corpus_235x304,corpus:{root}/corpus_real_235x304*4"])
+# round 5's third variant: gru2_corr (round 3) as a warm start, GRU2's first conv widened with zero weights on the
+# correlation taps (ivf.models.ivf_astereo.add_gru2_corr), so it starts as the shipped network
+VARIANTS["ft_gru2corr"] = ("ft + GRU2 looks up the all-pairs correlation too (gru2_corr, widened from zero)",
+                           FINE_TUNE + ["--set", "gru2_corr=true"])
 DEFAULT_VARIANTS = "base,bn_train,sep_corr,lr4e-4,real_data"
 # the realistic corpus and held-out set (seeds apart from the plain corpus 0..19,999 and held-out 1,000,000..)
 REAL_CORPUS = ["--style", "real", "--count", "5000", "--height", "235", "--width", "304", "--first-seed", "100000"]

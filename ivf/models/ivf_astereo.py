@@ -157,3 +157,26 @@ class IVFAStereo(StereoNetwork):
                 pred.volumes = {"cor": torch.log_softmax(vol[:, 0].float(), 1).detach().cpu(),
                                 "cat": torch.log_softmax(co.init_logits.float(), 1).detach().cpu()}
         return pred
+
+
+GRU2_COST_KEY = "update_block.encoder.convc1.weight"  # the 1x1 conv GRU2's lookup (+ message) enters by
+
+
+def add_gru2_corr(state_dict: dict[str, torch.Tensor], config: IVFConfig) -> dict[str, torch.Tensor]:
+    """Weights of an IVF model without `gru2_corr`, widened for one with it that computes the same function.
+
+    GRU2's lookup per level is [GEV taps G*(2r+1), correlation taps (2r+1)] with gru2_corr and only the GEV taps
+    without (ivf.nn.lookup.GeometryLookup), then GRU1's message: the first conv's columns are moved to their new
+    places and the correlation taps get zero weights, so a warm start begins exactly where the source stood and
+    learns to use the correlation from there. A state dict that already fits (or holds no GRU2) is returned as is.
+    """
+    w = state_dict.get(GRU2_COST_KEY)  # c1, L*(2r+1)*G + msg, 1, 1
+    taps, groups, levels = 2 * config.gev_radius + 1, config.concat.groups, config.gev_levels
+    if not config.gru2_corr or w is None or w.shape[1] != levels * taps * groups + config.message_ch:
+        return state_dict
+    parts = []
+    for level in range(levels):
+        parts.append(w[:, level * taps * groups:(level + 1) * taps * groups])  # this level's GEV taps
+        parts.append(w.new_zeros(w.shape[0], taps, *w.shape[2:]))  # its correlation taps: not used yet
+    parts.append(w[:, levels * taps * groups:])  # GRU1's message
+    return {**state_dict, GRU2_COST_KEY: torch.cat(parts, 1)}  # c1, L*(2r+1)*(G+1) + msg, 1, 1

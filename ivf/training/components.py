@@ -67,7 +67,10 @@ def init_model(config: TrainConfig, device: torch.device, warm_start: bool) -> n
                                settings=config.settings)
     model = ivf.models.load(config.model, device=str(device), size=config.size, precision="fp32",
                             random_weights=True, settings=config.settings)
-    report = copy_matching(model, *[read_checkpoint(p).state_dict for p in paths])
+    from ivf.models.ivf_astereo import add_gru2_corr
+
+    # ivf with gru2_corr from ivf weights without it: GRU2's first conv widened, the same function at step 0
+    report = copy_matching(model, *[add_gru2_corr(read_checkpoint(p).state_dict, model.config) for p in paths])
     total = len(model.state_dict())
     print(f"ivf train: warm start copied {len(set(report['loaded']))} of {total} tensors from {', '.join(paths)} "
           f"({len(report['skipped'])} source tensors did not fit)", file=sys.stderr)
