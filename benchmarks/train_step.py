@@ -79,7 +79,9 @@ def main() -> None:
                          "tools/train_recipe2.py)")
     ap.add_argument("--compile", default="off", choices=["off", "on", "both"],
                     help="torch.compile (inductor) the model's forward, and so its backward; both: each model "
-                         "plain and compiled side by side (the warm-up step pays the compile time, printed)")
+                         "plain and compiled side by side (the warm-up step pays the compile time, printed; on "
+                         "the AVX-512 bf16 host of 2026-12-24 the eager steps ran several times slower once "
+                         "inductor's kernels had run in the process: there, compare separate `on` and `off` runs)")
     ap.add_argument("--flops", action="store_true",
                     help="after the timing, count the FLOPs of one step of each model (torch.utils.flop_counter: "
                          "matmuls and convolutions, forward and backward), the rate its median step reaches, and "
