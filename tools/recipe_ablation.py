@@ -85,10 +85,15 @@ REAL_SYNTH = ["--style", "real", "--scenes", "--count", "48", "--height", "235",
 EVAL = ["--factors", "1,4", "--color", "gray", "--iters", "8"]
 
 
+def _option(name: str, flag: str) -> str | None:
+    """The value a variant gives `flag` (None when it does not give it)."""
+    args = VARIANTS[name][1]
+    return args[args.index(flag) + 1] if flag in args else None
+
+
 def variant_data(name: str) -> str | None:
     """A variant's own --data spec, with its {root} placeholder for RUNS (None: it reads the shared corpus)."""
-    args = VARIANTS[name][1]
-    return args[args.index("--data") + 1] if "--data" in args else None
+    return _option(name, "--data")
 
 
 def recipe(steps: int) -> list[str]:
@@ -101,17 +106,12 @@ def recipe(steps: int) -> list[str]:
 def start_of(names: list[str]) -> str | None:
     """The --init checkpoint the variants warm-start from (None: they train from scratch); one per round, so that
     its own score is the row every fine-tune is compared with."""
-    warm = [n for n in names if "--init" in VARIANTS[n][1]]
-    inits = {VARIANTS[n][1][VARIANTS[n][1].index("--init") + 1] for n in warm}
+    warm = [n for n in names if _option(n, "--init") is not None]
+    inits = {_option(n, "--init") for n in warm}
     if warm and (len(warm) != len(names) or len(inits) > 1):
         raise ValueError(f"variants {', '.join(names)} mix warm starts and runs from scratch, or several starts: "
                          "run them as separate rounds (--folder)")
     return next(iter(inits), None)
-
-
-def _model_of(name: str) -> str:
-    args = VARIANTS[name][1]
-    return args[args.index("--model") + 1]
 
 
 def score(model: str, ckpt: Path, out_dir: Path, sets: dict[str, Path], threads: int) -> None:
@@ -156,10 +156,10 @@ def report(root: Path, names: list[str], sets: dict[str, Path], steps: int, fold
     start = start_of(names)
     if start is not None:
         lines.append(row("start", f"the --init weights ({Path(start).name}) as they are", "0",
-                         root / folder / "start", _model_of(names[0])))
+                         root / folder / "start", _option(names[0], "--model")))
     for name in names:
         run = root / folder / name
-        lines.append(row(name, VARIANTS[name][0], f"{current_step(run)}/{steps}", run, _model_of(name)))
+        lines.append(row(name, VARIANTS[name][0], f"{current_step(run)}/{steps}", run, _option(name, "--model")))
     return "\n".join(lines)
 
 
@@ -178,7 +178,7 @@ def paired(root: Path, names: list[str], sets: dict[str, Path], folder: str = "a
     start = root / folder / "start"
     lines = ["| variant | set k | scenes better | median diff | mean diff | largest gain |", "|---" * 6 + "|"]
     for name in names:
-        model = _model_of(name)
+        model = _option(name, "--model")
         for s in sets:
             ref, own = _per_scene(start / f"score_{s}.json", model), _per_scene(root / folder / name /
                                                                                f"score_{s}.json", model)
@@ -210,7 +210,7 @@ def main() -> int:
     if unknown:
         ap.error(f"unknown variant(s) {', '.join(unknown)}: choose from {', '.join(VARIANTS)}")
     try:
-        start_of(names)
+        start = start_of(names)
     except ValueError as e:
         ap.error(str(e))
     sets = {"synth48": args.root / "synthval_235x304", "synthreal48": args.root / "synthreal_235x304"}
@@ -230,13 +230,12 @@ def main() -> int:
         own = {n: [a.replace("{root}", str(args.root)) for a in VARIANTS[n][1]] for n in names}
         if train_round_robin(runs, args.steps, args.chunk, base, run_args=own, recipe_of=recipe) != 0:
             return 1
-        start = start_of(names)
         if start is not None:
-            score(_model_of(names[0]), Path(start), args.root / args.folder / "start", sets, args.threads)
+            score(_option(names[0], "--model"), Path(start), args.root / args.folder / "start", sets, args.threads)
         for n in names:
-            score(_model_of(n), runs[n] / f"model_step{args.steps:06d}.pt", runs[n], sets, args.threads)
+            score(_option(n, "--model"), runs[n] / f"model_step{args.steps:06d}.pt", runs[n], sets, args.threads)
     table = report(args.root, names, sets, args.steps, args.folder)
-    if start_of(names) is not None:
+    if start is not None:
         table += "\n\nScene by scene against the start:\n\n" + paired(args.root, names, sets, args.folder)
     print(table)
     if args.markdown:
