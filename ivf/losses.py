@@ -42,7 +42,8 @@ def model_loss(model_name: str, pred: Prediction, gt: torch.Tensor, valid: torch
                ) -> tuple[torch.Tensor, dict[str, float]]:
     """Loss of `pred` for model `model_name` ("ivf", "igev", "mc", "mc+a") and detached metrics.
 
-    init_weight scales the smooth-L1 term on the initial disparity D^0 (ivf, igev; 1 is the papers' loss)."""
+    init_weight scales the smooth-L1 term on the initial disparity D^0 (ivf, igev; 1 is the papers' loss). A model
+    with a refiner (config `refine`) adds the L1 sequence loss of the refiner's steps."""
     mask = valid_mask(gt, valid, max_disp)
     if model_name == "igev":
         loss = init_weight * init_loss(pred.disp_init, gt, mask) + sequence_loss(pred.disp_cat_seq, gt, mask, gamma)
@@ -53,6 +54,8 @@ def model_loss(model_name: str, pred: Prediction, gt: torch.Tensor, valid: torch
                 + sequence_loss(pred.disp_cat_seq, gt, mask, gamma))
     else:
         raise ValueError(f"no loss for model {model_name!r}")
+    if pred.disp_refine_seq:  # the refiner's steps (config `refine`), weighted as a sequence of their own
+        loss = loss + sequence_loss(pred.disp_refine_seq, gt, mask, gamma)
     with torch.no_grad():
         err = (pred.disparity.float() - torch.where(mask, gt, torch.zeros_like(gt))).abs()[mask]
         n = max(err.numel(), 1)

@@ -46,6 +46,8 @@ class Prediction:
     disp_init: B,1,H,W initial disparity from the concatenation volume (IGEV, IVF; training loss) or None.
     disp_cat_seq / disp_cor_seq: full-resolution per-iteration predictions used by the losses; filled in
       training mode (every iteration) and holds only the last one in eval mode.
+    disp_refine_seq: the refiner's output after each of its steps (config `refine`; empty without it), the
+      last one being `disparity`; every step in training mode, the last one in eval mode.
     trace: per-iteration records when forward(..., trace=True), else None.
     volumes: when traced, 1/s-resolution log-probabilities {"cor": B,D,h,w, "cat": B,D,h,w} for cost_at.
     volume_scale: pixels of the full-resolution image per volume level and per volume pixel (4 or 8).
@@ -59,6 +61,7 @@ class Prediction:
     disp_init: torch.Tensor | None = None
     disp_cat_seq: list[torch.Tensor] = field(default_factory=list)
     disp_cor_seq: list[torch.Tensor] = field(default_factory=list)
+    disp_refine_seq: list[torch.Tensor] = field(default_factory=list)
     trace: list[IterationRecord] | None = None
     volumes: dict[str, torch.Tensor] | None = None
     volume_scale: int = 4

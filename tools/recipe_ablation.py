@@ -68,6 +68,12 @@ VARIANTS["ft_real"] = ("ft + half the data from realistic scenes (--style real)"
 # correlation taps (ivf.models.ivf_astereo.add_gru2_corr), so it starts as the shipped network
 VARIANTS["ft_gru2corr"] = ("ft + GRU2 looks up the all-pairs correlation too (gru2_corr, widened from zero)",
                            FINE_TUNE + ["--set", "gru2_corr=true"])
+# round 6 (README "Recipe ablations"): a sub-pixel refiner after the GRUs (ivf.nn.refine) on the 1/4 or the 1/2 grid,
+# added to the shipped weights as the identity (its residual conv starts at zero) and fine-tuned with them
+VARIANTS["ft_refine4"] = ("ft + a sub-pixel refiner on the 1/4 grid (refine.stride=4, new weights from zero)",
+                          FINE_TUNE + ["--set", "refine.stride=4"])
+VARIANTS["ft_refine2"] = ("ft + a sub-pixel refiner on the 1/2 grid (refine.stride=2, new weights from zero)",
+                          FINE_TUNE + ["--set", "refine.stride=2"])
 DEFAULT_VARIANTS = "base,bn_train,sep_corr,lr4e-4,real_data"
 # the realistic corpus and held-out set (seeds apart from the plain corpus 0..19,999 and held-out 1,000,000..)
 REAL_CORPUS = ["--style", "real", "--count", "5000", "--height", "235", "--width", "304", "--first-seed", "100000"]

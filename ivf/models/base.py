@@ -12,6 +12,7 @@ import torch.nn as nn
 from ivf.errors import UserError
 from ivf.models.branches import normalize
 from ivf.nn.confidence import with_texture
+from ivf.nn.refine import DisparityRefiner
 from ivf.padding import InputPadder
 from ivf.prediction import IterationRecord, Prediction
 
@@ -74,6 +75,9 @@ class StereoNetwork(nn.Module):
         self.precision = "fp32"
         self.weights_source = "random"  # or the checkpoint the weights came from (set by the loader)
         self._warned_random = False
+        rc = getattr(config, "refine", None)
+        self.refiner = None if rc is None or not rc.stride else DisparityRefiner(
+            rc.stride, rc.steps, rc.feat_ch, rc.hidden, rc.radius, config.max_disp)
 
     @property
     def default_iters(self) -> int:
@@ -133,11 +137,16 @@ class StereoNetwork(nn.Module):
         rec = Recorder(padder, self.config.stride, trace, on_iteration)
         with self._autocast(l.device):
             pred = self._forward(l, r, ld, iters=iters, rec=rec, trace=trace)
+            if self.refiner is not None:  # sub-pixel refinement of the final disparity on a finer grid
+                steps = self.refiner(l, r, pred.disparity)  # B,1,H,W each
+                pred.disparity = steps[-1]
+                pred.disp_refine_seq = steps if self.training else steps[-1:]
         unpad = padder.unpad
         pred.disparity = unpad(pred.disparity).float()
         pred.disp_init = None if pred.disp_init is None else unpad(pred.disp_init).float()
         pred.disp_cat_seq = [unpad(d).float() for d in pred.disp_cat_seq]
         pred.disp_cor_seq = [unpad(d).float() for d in pred.disp_cor_seq]
+        pred.disp_refine_seq = [unpad(d).float() for d in pred.disp_refine_seq]
         if pred.confidence is not None:  # the volume's support times the left view's texture support
             pred.confidence = with_texture(unpad(pred.confidence).float(), left)
         if trace:

@@ -45,6 +45,23 @@ class CorrConfig:
 
 
 @dataclass(frozen=True)
+class RefineConfig:
+    """Sub-pixel refinement after the GRUs (ivf.nn.refine): stride 0 = none, 2 or 4 = on the 1/2 or 1/4 grid."""
+
+    stride: int = 0
+    steps: int = 2
+    feat_ch: int = 24
+    hidden: int = 32
+    radius: int = 2
+
+    def __post_init__(self):
+        if self.stride not in (0, 2, 4):
+            raise UserError("refine.stride must be 0 (no refinement), 2 or 4")
+        if self.stride and (self.steps < 1 or self.radius < 1):
+            raise UserError("refine.steps and refine.radius must be >= 1")
+
+
+@dataclass(frozen=True)
 class NetworkConfig:
     """Shared fields of IGEV, MC and IVF configs.
 
@@ -63,6 +80,7 @@ class NetworkConfig:
     mask_hidden: int = 256  # hidden channels of the convex-upsampling mask heads
     train_iters: int = 22
     valid_iters: int = 32
+    refine: RefineConfig = field(default_factory=RefineConfig)
 
     def __post_init__(self):
         if self.downsample not in (2, 3):
@@ -214,6 +232,8 @@ def config_from_dict(cls_name: str, data: dict):
         data["concat"] = ConcatConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data["concat"].items()})
     if "corr" in data and isinstance(data["corr"], dict):
         data["corr"] = CorrConfig(**data["corr"])
+    if "refine" in data and isinstance(data["refine"], dict):
+        data["refine"] = RefineConfig(**data["refine"])
     if "cascade" in data:
         data["cascade"] = tuple(CascadeStage(**s) if isinstance(s, dict) else s for s in data["cascade"])
     for key in ("hidden", "context_widths"):

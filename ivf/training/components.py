@@ -55,18 +55,20 @@ def build_components(config: TrainConfig, device: torch.device, *, warm_start: b
 
 def init_model(config: TrainConfig, device: torch.device, warm_start: bool) -> nn.Module:
     """The model of `config`; with --init, its weights: one checkpoint of the same architecture (strict), or
-    for ivf a comma-separated list of checkpoints (e.g. official IGEV and MC-Stereo) copied by name and shape."""
+    for ivf a comma-separated list of checkpoints (e.g. official IGEV and MC-Stereo) copied by name and shape —
+    by name and shape too for a model given a refiner (`--set refine.stride=4`) on weights without one."""
     import ivf.models
     from ivf.models.checkpoint import read_checkpoint
     from ivf.models.checkpoint import warm_start as copy_matching
 
     paths = [p for p in (config.init or "").split(",") if p] if warm_start else []
-    if len(paths) <= 1 and not (paths and config.model == "ivf"):
-        return ivf.models.load(config.model, checkpoint=paths[0] if paths else None, device=str(device),
-                               size=config.size, precision="fp32", random_weights=not paths,
-                               settings=config.settings)
     model = ivf.models.load(config.model, device=str(device), size=config.size, precision="fp32",
                             random_weights=True, settings=config.settings)
+    if not paths:
+        return model
+    if len(paths) == 1 and config.model != "ivf" and model.refiner is None:
+        return ivf.models.load(config.model, checkpoint=paths[0], device=str(device), size=config.size,
+                               precision="fp32", settings=config.settings)
     from ivf.models.ivf_astereo import add_gru2_corr
 
     # ivf with gru2_corr from ivf weights without it: GRU2's first conv widened, the same function at step 0
