@@ -3,6 +3,7 @@ step timed in the same run as the reference ratio (the host's speed drifts: comp
 
     python benchmarks/train_step.py [--batch 4] [--crop 192 256] [--iters 8] [--precision auto|bf16|fp32] [--rounds 3]
         [--depthwise fp32|bf16|both] [--batchnorm frozen|train|auto] [--compile off|on|both]
+        [--layout contiguous|channels_last|both]
         [--models ivf:small,ivf:small:corr.backbone=convnext_atto,igev:small,mc:small,igev:full]
 
 A model spec is NAME:SIZE[:SETTING[;SETTING]] with `--set`-style settings (ivf.models.settings).
@@ -27,8 +28,12 @@ from ivf.training.components import batchnorm2d_names, freeze_batchnorm2d
 
 def make_step(name: str, size: str, batch: int, crop: tuple[int, int], iters: int, precision: str,
               settings: tuple[str, ...] = (), depthwise_fp32: bool = True, batchnorm: str = "frozen",
-              compiled: bool = False):
+              compiled: bool = False, channels_last: bool = False):
     model = load(name, size=size, random_weights=True, settings=settings)
+    layout = torch.channels_last if channels_last else torch.contiguous_format
+    for p in model.parameters():  # the 4-D weights (and so the 2-D convolutions' outputs) in NHWC
+        if p.dim() == 4:
+            p.data = p.data.contiguous(memory_format=layout)
     if not depthwise_fp32:  # back to plain Conv2d: depthwise convolutions under bf16 autocast too
         for m in model.modules():
             if type(m) is CPUDepthwiseConv2d:
@@ -38,8 +43,8 @@ def make_step(name: str, size: str, batch: int, crop: tuple[int, int], iters: in
     opt = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=1e-5, eps=1e-8, foreach=True)
     h, w = crop
     g = torch.Generator().manual_seed(0)
-    left = torch.rand(batch, 3, h, w, generator=g) * 255
-    right = torch.rand(batch, 3, h, w, generator=g) * 255
+    left = (torch.rand(batch, 3, h, w, generator=g) * 255).contiguous(memory_format=layout)
+    right = (torch.rand(batch, 3, h, w, generator=g) * 255).contiguous(memory_format=layout)
     gt = torch.rand(batch, 1, h, w, generator=g) * 64
     dtype = torch.bfloat16 if precision == "bf16" else None
     net = torch.compile(model) if compiled else model  # inductor: the forward, and so its backward
@@ -82,6 +87,9 @@ def main() -> None:
                          "plain and compiled side by side (the warm-up step pays the compile time, printed; on "
                          "the AVX-512 bf16 host of 2026-12-24 the eager steps ran several times slower once "
                          "inductor's kernels had run in the process: there, compare separate `on` and `off` runs)")
+    ap.add_argument("--layout", default="contiguous", choices=["contiguous", "channels_last", "both"],
+                    help="memory format of the weights and input views: contiguous NCHW (as `ivf train`), "
+                         "channels_last (NHWC), or both side by side")
     ap.add_argument("--flops", action="store_true",
                     help="after the timing, count the FLOPs of one step of each model (torch.utils.flop_counter: "
                          "matmuls and convolutions, forward and backward), the rate its median step reaches, and "
@@ -101,15 +109,18 @@ def main() -> None:
     steps, forwards = {}, {}
     modes = {"fp32": [True], "bf16": [False], "both": [True, False]}[args.depthwise]
     compiles = {"off": [False], "on": [True], "both": [False, True]}[args.compile]
+    layouts = {"contiguous": [False], "channels_last": [True], "both": [False, True]}[args.layout]
     for name, size, extra in specs:
         settings = tuple(x for x in extra.split(";") if x)
         for fp32 in modes:
-            for compiled in compiles:
+            for compiled, nhwc in [(c, n) for c in compiles for n in layouts]:
                 model, step, forward = make_step(name, size, args.batch, tuple(args.crop), args.iters, args.precision,
-                                        settings, depthwise_fp32=fp32, batchnorm=args.batchnorm, compiled=compiled)
+                                                 settings, depthwise_fp32=fp32, batchnorm=args.batchnorm,
+                                                 compiled=compiled, channels_last=nhwc)
                 label = size + (":" + extra if extra else "") + ("" if len(modes) == 1 else
                                                                  f" dw {'fp32' if fp32 else 'bf16'}")
                 label += " compiled" if compiled else ""
+                label += " channels_last" if nhwc else ""
                 warm = step()  # warm-up (and the compile)
                 if compiled:
                     print(f"{name}:{label}: first step (compile included) {warm:.0f} s", flush=True)

@@ -359,3 +359,51 @@ def test_small_configs_run_at_their_training_iterations(name):
     small, full = make_config(name, "small"), make_config(name, "full")
     assert small.valid_iters == small.train_iters == 8
     assert (full.train_iters, full.valid_iters) == (22, 32)
+
+
+def test_warp_correlation_peaks_at_the_true_shift():
+    from ivf.nn.refine import warp_correlation
+
+    g = torch.Generator().manual_seed(1)
+    feat = torch.randn(1, 8, 6, 40, generator=g)
+    fl, fr = feat[..., :-3], feat[..., 3:]  # fl(x) = fr(x - 3): x_right = x_left - 3
+    for guess, best in ((3.0, 2), (2.0, 3), (4.0, 1)):  # offset index 2 = no correction (radius 2)
+        corr = warp_correlation(fl, fr, torch.full((1, 1, 6, 37), guess), radius=2)  # 1,5,6,37
+        assert tuple(corr.shape) == (1, 5, 6, 37)
+        assert int(corr[..., 8:].mean((0, 2, 3)).argmax()) == best, guess
+
+
+@pytest.mark.parametrize("name", ["ivf", "igev", "mc"])
+def test_a_refiner_added_to_weights_starts_as_the_identity_and_trains_on_its_own_loss(name):
+    left, right, gt = pair()
+    base = tiny(name).eval()
+    refined = tiny(name, settings=["refine.stride=4"]).eval()
+    report = warm_start(refined, base.state_dict())
+    assert set(refined.state_dict()) - set(report["loaded"]) == {k for k in refined.state_dict()
+                                                                   if k.startswith("refiner.")}
+    with torch.no_grad():
+        a, p = base(left, right, iters=2), refined(left, right, iters=2)
+    assert len(p.disp_refine_seq) == 1 and torch.equal(p.disparity, p.disp_refine_seq[0])
+    assert torch.allclose(a.disparity, p.disparity, atol=1e-4)  # the residual conv starts at zero
+    refined.train()
+    pred = refined(left, right, iters=2)
+    assert len(pred.disp_refine_seq) == 2  # both refiner steps enter the loss in training
+    loss, _ = model_loss(name, pred, gt)
+    loss.backward()
+    assert refined.refiner.delta.weight.grad.abs().sum() > 0
+    # the refiner's input is detached: its loss alone sends no gradient into the network before it
+    refined.zero_grad()
+    from ivf.losses import sequence_loss, valid_mask
+    pred = refined(left, right, iters=2)
+    sequence_loss(pred.disp_refine_seq, gt, valid_mask(gt, None)).backward()
+    outside = [p.grad for n, p in refined.named_parameters() if not n.startswith("refiner.")]
+    assert all(g is None or not g.any() for g in outside)
+
+
+def test_refine_settings_are_checked_and_survive_a_checkpoint(tmp_path):
+    with pytest.raises(UserError, match="refine.stride"):
+        make_config("igev", "small", refine=__import__("ivf.models.configs", fromlist=["x"]).RefineConfig(stride=3))
+    model = tiny("igev", settings=["refine.stride=2", "refine.steps=1"])
+    save_checkpoint(tmp_path / "m.pt", model)
+    back = load("igev", checkpoint=tmp_path / "m.pt")
+    assert back.config.refine == model.config.refine and back.refiner.stride == 2 and back.refiner.steps == 1

@@ -430,7 +430,7 @@ def test_the_fine_tune_variants_start_from_every_tensor_of_the_shipped_ivf_small
     from ivf.training.config import TrainConfig
 
     shipped = read_checkpoint(ra.SHIPPED_IVF).state_dict
-    for name in ("ft", "ft_real", "ft_gru2corr"):
+    for name in ("ft", "ft_real", "ft_gru2corr", "ft_refine4", "ft_refine2"):
         args = ra.VARIANTS[name][1]
         assert args[args.index("--init") + 1] == ra.SHIPPED_IVF and args[args.index("--lr") + 1] == "1e-4"
         settings = tuple(args[i + 1] for i, a in enumerate(args) if a == "--set")
@@ -438,10 +438,11 @@ def test_the_fine_tune_variants_start_from_every_tensor_of_the_shipped_ivf_small
                              settings=settings)
         own = init_model(config, torch.device("cpu"), warm_start=True).state_dict()
         # a fine-tune that started partly from random weights would not be the shipped network fine-tuned
-        assert set(own) == set(shipped), name
-        same = [k for k in own if own[k].shape == shipped[k].shape and torch.equal(own[k], shipped[k].to(own[k]))]
+        new = {k for k in own if k.startswith("refiner.")}  # the refiner variants' own new module
+        assert bool(new) == name.startswith("ft_refine") and set(own) - new == set(shipped), name
+        same = [k for k in shipped if own[k].shape == shipped[k].shape and torch.equal(own[k], shipped[k].to(own[k]))]
         widened = name == "ft_gru2corr"
-        assert set(own) - set(same) == ({GRU2_COST_KEY} if widened else set()), name
+        assert set(shipped) - set(same) == ({GRU2_COST_KEY} if widened else set()), name
     assert "corpus:{root}/corpus_real_235x304*4" in ra.VARIANTS["ft_real"][1][-1]
 
 

@@ -138,7 +138,7 @@ class StereoNetwork(nn.Module):
         with self._autocast(l.device):
             pred = self._forward(l, r, ld, iters=iters, rec=rec, trace=trace)
             if self.refiner is not None:  # sub-pixel refinement of the final disparity on a finer grid
-                steps = self.refiner(l, r, pred.disparity)  # B,1,H,W each
+                steps = self.refiner(self._refiner_left(l, ld), r, pred.disparity)  # B,1,H,W each
                 pred.disparity = steps[-1]
                 pred.disp_refine_seq = steps if self.training else steps[-1:]
         unpad = padder.unpad
@@ -165,6 +165,10 @@ class StereoNetwork(nn.Module):
         with self._autocast(l.device):
             vols = self._volumes(l, r, ld)
         return {k: v.float() for k, v in vols.items()}
+
+    def _refiner_left(self, l: torch.Tensor, ld: torch.Tensor | None) -> torch.Tensor:
+        """The left view the refiner matches against the right one (MC-Stereo+A: its I_L')."""
+        return l
 
     def _need_upsample(self, itr: int, iters: int, rec: Recorder) -> bool:
         return self.training or rec.enabled or itr == iters - 1

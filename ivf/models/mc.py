@@ -42,6 +42,9 @@ class MCStereo(StereoNetwork):
     def _inputs(self, l, ld):
         return ld if self.config.degrade_left else l
 
+    def _refiner_left(self, l, ld):
+        return self._inputs(l, ld)
+
     def _volumes(self, l, r, ld):
         return {"cor": corr_volume(self, self.config, self._inputs(l, ld), r)[:, 0]}
 
