@@ -131,6 +131,18 @@ def loss_line(rows: list[dict], meta: dict) -> str:
             + ("not recorded" if last is None else f"{float(last):.3f}") + " |")
 
 
+def init_lines(meta: dict) -> list[str]:
+    """The card's warm-start row (a run started with `ivf train --init`): which weights its steps come on top of."""
+    init = meta.get("init")
+    if not init:
+        return []
+    shown = [str(Path(p).resolve().relative_to(ROOT)) if Path(p).resolve().is_relative_to(ROOT) else Path(p).name
+             for p in str(init).split(",")]
+    at = f" as of commit {str(meta['commit'])[:10]}" if meta.get("commit") else ""
+    return [f"| started from | `--init {','.join(shown)}`{at}: every tensor of the same name and shape copied, the "
+            "others new; this card's steps and schedule come on top of those weights' own training (their card) |"]
+
+
 def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: int,
          synth: list[dict] | None = None, root: Path = Path(RUNS), scores: dict | None = None,
          eval_cmd: str = EVAL_CMD) -> str:
@@ -151,6 +163,7 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
         f"| steps | {meta.get('steps')} of a {int(meta.get('schedule_steps', 10000)):,}-step OneCycle schedule "
         f"({meta.get('samples_seen')} samples) |",
         f"| recipe changes on resume | {history_text(meta.get('history') or [])} |",
+        *init_lines(meta),
         f"| batch, crop, iterations | {meta.get('batch')}, {meta.get('crop')}, {meta.get('iters')} |",
         f"| optimiser | AdamW lr {meta.get('lr')} (OneCycle, linear), weight decay 1e-5, grad clip 1.0 |",
         f"| precision | {precision_text(meta.get('precision'))} |",

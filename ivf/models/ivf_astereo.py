@@ -171,8 +171,10 @@ def add_gru2_corr(state_dict: dict[str, torch.Tensor], config: IVFConfig) -> dic
     learns to use the correlation from there. A state dict that already fits (or holds no GRU2) is returned as is.
     """
     w = state_dict.get(GRU2_COST_KEY)  # c1, L*(2r+1)*G + msg, 1, 1
+    if not getattr(config, "gru2_corr", False) or w is None:  # (another network's config: nothing to widen)
+        return state_dict
     taps, groups, levels = 2 * config.gev_radius + 1, config.concat.groups, config.gev_levels
-    if not config.gru2_corr or w is None or w.shape[1] != levels * taps * groups + config.message_ch:
+    if w.shape[1] != levels * taps * groups + config.message_ch:
         return state_dict
     parts = []
     for level in range(levels):
