@@ -14,13 +14,15 @@ TINY = dict(hidden=(16,), context_widths=(8, 8, 16), head_hidden=16, motion_ch=1
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["igev", "ivf"])
-def test_exported_graph_matches_pytorch_on_a_tiny_input(tmp_path, name):
+@pytest.mark.parametrize("name,settings", [("igev", ()), ("ivf", ()), ("igev", ("refine.stride=4",))])
+def test_exported_graph_matches_pytorch_on_a_tiny_input(tmp_path, name, settings):
     from ivf.deploy.onnx import compare_with_torch, export_onnx, input_names
 
     torch.manual_seed(0)
     extra = dict(message_ch=8) if name == "ivf" else {}
-    model = ivf.models.load(name, random_weights=True, **TINY, **extra)
+    model = ivf.models.load(name, random_weights=True, settings=settings, **TINY, **extra)
+    if model.refiner is not None:  # its residual conv starts at zero: give it weights, so the graph has to match
+        torch.nn.init.normal_(model.refiner.delta.weight, std=0.05)
     report = export_onnx(model, tmp_path / f"{name}.onnx", 64, 96, iters=2)
     assert report.path.is_file() and not list(tmp_path.glob("*.data"))  # one self-contained file
     g = torch.Generator().manual_seed(1)

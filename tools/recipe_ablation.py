@@ -74,6 +74,13 @@ VARIANTS["ft_refine4"] = ("ft + a sub-pixel refiner on the 1/4 grid (refine.stri
                           FINE_TUNE + ["--set", "refine.stride=4"])
 VARIANTS["ft_refine2"] = ("ft + a sub-pixel refiner on the 1/2 grid (refine.stride=2, new weights from zero)",
                           FINE_TUNE + ["--set", "refine.stride=2"])
+# round 7: round 6's refiners barely moved (median |change| 0.01 px after 800 steps at lr <= 1e-4 from a zero
+# residual conv), so the refiner alone is trained, at 10x the lr, on the shipped network it refines (frozen)
+REFINER_ONLY = RECIPE2 + ["--init", SHIPPED_IVF, "--lr", "1e-3", "--train-only", "refiner"]
+VARIANTS["ref4"] = ("the shipped ivf_small frozen + a refiner on the 1/4 grid trained alone (peak lr 1e-3)",
+                    REFINER_ONLY + ["--set", "refine.stride=4"])
+VARIANTS["ref2"] = ("the shipped ivf_small frozen + a refiner on the 1/2 grid trained alone (peak lr 1e-3)",
+                    REFINER_ONLY + ["--set", "refine.stride=2"])
 DEFAULT_VARIANTS = "base,bn_train,sep_corr,lr4e-4,real_data"
 # the realistic corpus and held-out set (seeds apart from the plain corpus 0..19,999 and held-out 1,000,000..)
 REAL_CORPUS = ["--style", "real", "--count", "5000", "--height", "235", "--width", "304", "--first-seed", "100000"]

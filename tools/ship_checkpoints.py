@@ -159,7 +159,9 @@ def card(name: str, meta: dict, rows: list[dict], summary: list[dict], params: i
            "(symmetric training: the paper's protocol for its baselines)")
         + ", defaults of `ivf.data.augment.AugmentConfig` |",
         f"| model settings | {', '.join(f'`{x}`' for x in meta.get('settings') or []) or 'the size defaults'}; "
-        f"BatchNorm2d {meta.get('batchnorm', 'as the trainer chose')} |",
+        f"BatchNorm2d {meta.get('batchnorm', 'as the trainer chose')}"
+        + (f"; only `{meta['train_only']}` trained (every other parameter frozen at its --init value)"
+           if meta.get("train_only") else "") + " |",
         f"| steps | {meta.get('steps')} of a {int(meta.get('schedule_steps', 10000)):,}-step OneCycle schedule "
         f"({meta.get('samples_seen')} samples) |",
         f"| recipe changes on resume | {history_text(meta.get('history') or [])} |",

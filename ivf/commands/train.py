@@ -67,6 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--symmetric", action="store_true",
                         help="never degrade the right view in augmentation (symmetric training, as the paper's "
                              "IGEV and MC baselines most likely were)")
+    parser.add_argument("--train-only", default=None, metavar="MODULE",
+                        help="train only this module's parameters (e.g. refiner, with --set refine.stride=4 and "
+                             "--init weights), every other one frozen")
     parser.add_argument("--stop-at", type=int, default=None, metavar="STEP",
                         help="save and stop at this step (the schedule still spans --steps); resume later")
 
@@ -82,7 +85,7 @@ def config_from_args(args: argparse.Namespace):
         keep_at=tuple(args.keep_at), resume=args.resume, init=args.init, workers=args.workers,
         continue_from=args.continue_from, threads=args.threads, seed=args.seed, log_every=args.log_every,
         device=args.device, progress=not args.no_progress, settings=tuple(args.settings), batchnorm=args.batchnorm,
-        degrade_right=not args.symmetric)
+        degrade_right=not args.symmetric, train_only=args.train_only)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -21,7 +21,7 @@ BATCHNORM = ("auto", "train", "frozen")
 SIZES = ("small", "full")
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 
-LOCKED_FIELDS = frozenset({"model", "size", "weight_decay", "adam_eps", "seed", "settings"})
+LOCKED_FIELDS = frozenset({"model", "size", "weight_decay", "adam_eps", "seed", "settings", "train_only"})
 # `steps` and `lr` may change on resume: the schedule is then rebuilt for them (see trainer.make_scheduler).
 OPERATIONAL_FIELDS = frozenset({
     "out", "steps", "resume", "init", "continue_from", "workers", "threads", "log_every", "ckpt_every",
@@ -41,6 +41,8 @@ class TrainConfig:
     affine parameters train) for every layer — right for an ImageNet-pretrained backbone; "train": ordinary
     training-mode BatchNorm; "auto": frozen exactly where --init supplied the running statistics, trained
     elsewhere (so a from-scratch run trains them all). Decided at step 0 and kept with the run.
+    train_only: the name of one module of the model (`refiner`): only its parameters get gradients and AdamW, the
+    rest of the network (typically --init weights) stays as it is.
     """
 
     model: str
@@ -73,6 +75,7 @@ class TrainConfig:
     settings: tuple[str, ...] = ()
     batchnorm: str = "auto"
     degrade_right: bool = True  # False: symmetric training, the right view never degraded (the paper's baselines)
+    train_only: str | None = None  # a module name (e.g. "refiner"): only its parameters train, all others frozen
 
     def __post_init__(self) -> None:
         for option, value, choices in (("model", self.model, MODELS), ("size", self.size, SIZES),

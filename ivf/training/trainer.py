@@ -96,6 +96,17 @@ def _copy_atomic(src: Path, dst: Path) -> None:
         shutil.copyfile(src, tmp)
 
 
+def restrict_training(model: nn.Module, module: str) -> None:
+    """Only the parameters of `module` (a name of model.named_modules()) keep requires_grad; UserError if none."""
+    prefix = module.rstrip(".") + "."
+    names = [n for n, _ in model.named_parameters() if n.startswith(prefix)]
+    if not names:
+        raise UserError(f"--train-only {module}: the {getattr(model, 'name', 'model')} model has no parameters "
+                        "under that name (e.g. refiner, with --set refine.stride=4)")
+    for name, p in model.named_parameters():
+        p.requires_grad_(name.startswith(prefix))
+
+
 class Trainer:
     """One run of `config` on this process (one rank of a DDP world, or alone). Use `train()`."""
 
@@ -112,7 +123,10 @@ class Trainer:
         components = components or build_components(config, ctx.device, warm_start=prior is None)
         self.components = components
         self.model = components.model.to(ctx.device)
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay,
+        if config.train_only:
+            restrict_training(self.model, config.train_only)
+        trained = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(trained, lr=config.lr, weight_decay=config.weight_decay,
                                            eps=config.adam_eps, foreach=True)
         self.scaler = torch.amp.GradScaler(ctx.device.type, enabled=self.precision == "fp16")
         self.step, self.samples_seen, self.wall_s = 0, 0, 0.0
@@ -261,7 +275,7 @@ class Trainer:
             "hardware": hardware_string(self.ctx, self.threads), "final_loss": self.last_loss,
             "commit": git_commit(), "init": cfg.init, "schedule_steps": cfg.steps, "history": self.history,
             "settings": list(cfg.settings), "batchnorm": cfg.batchnorm, "degrade_right": cfg.degrade_right,
-            "frozen_bn_layers": len(self.frozen_bn),
+            "frozen_bn_layers": len(self.frozen_bn), "train_only": cfg.train_only,
             "saved_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         }
 
