@@ -197,6 +197,17 @@ def test_from_scratch_step_updates_batchnorm_statistics_unless_frozen(tmp_path, 
     assert not bn.weight.requires_grad or bn.weight.grad is not None  # the affine part trains either way
 
 
+def test_train_only_moves_one_module_and_refuses_a_name_the_model_lacks(tmp_path):
+    comps = toy_components()
+    before = params(comps.model)
+    train(toy_config(tmp_path / "a", steps=2, train_only="update", batchnorm="frozen"), comps)
+    after = params(comps.model)
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert moved == {"update.weight", "update.bias"}
+    with pytest.raises(UserError, match="--train-only refiner"):
+        train(toy_config(tmp_path / "b", steps=1, train_only="refiner"), toy_components())
+
+
 def test_auto_freezes_exactly_the_warm_started_batchnorm_and_keeps_that_on_resume(tmp_path):
     comps = toy_components()
     with torch.no_grad():  # as if --init had filled this layer's statistics from a pretrained checkpoint
