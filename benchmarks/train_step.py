@@ -10,11 +10,13 @@ A model spec is NAME:SIZE[:SETTING[;SETTING]] with `--set`-style settings (ivf.m
 
 Models are stepped round-robin so drift hits every model alike; in each round a model runs one untimed step
 and then the timed one (as in training, where steps follow each other; a step right after another model's
-step pays for cold caches and re-grown allocations). The median of the rounds is printed.
+step pays for cold caches and re-grown allocations). The median of the rounds is printed, with the median number
+of minor page faults of a timed step (fresh pages the kernel had to map and zero: see --malloc).
 """
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
 import time
 
@@ -90,6 +92,10 @@ def main() -> None:
     ap.add_argument("--layout", default="contiguous", choices=["contiguous", "channels_last", "both"],
                     help="memory format of the weights and input views: contiguous NCHW (as `ivf train`), "
                          "channels_last (NHWC), or both side by side")
+    ap.add_argument("--malloc", default="keep", choices=["keep", "system"],
+                    help="keep (default, as `ivf train`): glibc's malloc keeps freed blocks for reuse "
+                         "(ivf.training.process.keep_freed_memory); system: glibc's defaults. Process-wide: "
+                         "compare separate runs")
     ap.add_argument("--flops", action="store_true",
                     help="after the timing, count the FLOPs of one step of each model (torch.utils.flop_counter: "
                          "matmuls and convolutions, forward and backward), the rate its median step reaches, and "
@@ -105,6 +111,10 @@ def main() -> None:
 
         args.precision = cpu_precision()
     torch.set_num_threads(args.threads)
+    if args.malloc == "keep":
+        from ivf.training.process import keep_freed_memory
+
+        print(f"malloc: keeps freed memory ({'set' if keep_freed_memory() else 'not glibc: unchanged'})")
     specs = [(s.split(":") + [""])[:3] for s in args.models.split(",")]
     steps, forwards = {}, {}
     modes = {"fp32": [True], "bf16": [False], "both": [True, False]}[args.depthwise]
@@ -126,21 +136,23 @@ def main() -> None:
                     print(f"{name}:{label}: first step (compile included) {warm:.0f} s", flush=True)
                 steps[(name, label)] = (step, sum(p.numel() for p in model.parameters()))
                 forwards[(name, label)] = forward
-    times = {k: [] for k in steps}
+    times, faults = {k: [] for k in steps}, {k: [] for k in steps}
     for _ in range(args.rounds):
         for k, (step, _) in steps.items():
             step()  # the first step after another model's is slower (caches, allocator): training runs
+            before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             times[k].append(step())  # steps back to back, so the timed one follows a step of the same model
+            faults[k].append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
     ref = next((statistics.median(ts) for (n, size), ts in times.items() if n == "igev" and size.startswith("full")),
                None)
     print(f"train step: batch {args.batch}, crop {args.crop[0]}x{args.crop[1]}, iters {args.iters}, "
           f"{args.precision}, {args.threads} threads, median of {args.rounds} rounds")
-    print(f"{'model':<50}{'params':>10}{'s/step':>10}{'min':>8}{'max':>8}{'vs igev full':>14}")
+    print(f"{'model':<50}{'params':>10}{'s/step':>10}{'min':>8}{'max':>8}{'vs igev full':>14}{'page faults':>13}")
     for (name, size), ts in times.items():
         med = statistics.median(ts)
         ratio = f"{med / ref:.2f}" if ref else "-"
         print(f"{name + ':' + size:<50}{steps[(name, size)][1] / 1e6:>9.2f}M{med:>10.2f}{min(ts):>8.2f}"
-              f"{max(ts):>8.2f}{ratio:>14}")
+              f"{max(ts):>8.2f}{ratio:>14}{statistics.median(faults[(name, size)]):>13,.0f}")
     if args.flops:
         dtype = torch.bfloat16 if args.precision == "bf16" else torch.float32  # the dtype the step's convs run in
         rate = matmul_rate(dtype=dtype)
@@ -201,8 +213,8 @@ CONV_OPS = ("aten::convolution_backward", "aten::mkldnn_convolution")
 
 
 def profile_step(label: str, step, top: int = 10) -> None:
-    """One step under torch.profiler: the convolutions' share of it, and its costliest convolution calls (forward
-    and backward) by input shape."""
+    """One step under torch.profiler: the convolutions' share of it, its costliest operators, and its costliest
+    convolution calls (forward and backward) by input shape."""
     from torch.profiler import ProfilerActivity, profile
 
     with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
@@ -213,6 +225,10 @@ def profile_step(label: str, step, top: int = 10) -> None:
     print(f"\n{label}: one step {step_ms:.0f} ms self CPU; convolution backward {share[CONV_OPS[0]]:.0f} ms "
           f"({100 * share[CONV_OPS[0]] / step_ms:.0f} %), forward {share[CONV_OPS[1]]:.0f} ms "
           f"({100 * share[CONV_OPS[1]] / step_ms:.0f} %)")
+    print(f"{label}: costliest operators of one step (self CPU ms, share, calls)")
+    for e in sorted(totals, key=lambda e: -e.self_cpu_time_total)[:top]:
+        ms = e.self_cpu_time_total / 1e3
+        print(f"  {e.key:40s} {ms:8.1f} ms {100 * ms / step_ms:5.1f} %  x{e.count}")
     events = [e for e in prof.key_averages(group_by_input_shape=True) if e.key in CONV_OPS]
     print(f"{label}: costliest convolutions of one step (self CPU ms, calls, input shapes)")
     for e in sorted(events, key=lambda e: -e.self_cpu_time_total)[:top]:

@@ -511,3 +511,15 @@ def test_symmetric_training_never_degrades_the_right_view(tmp_path):
     comps = build_components(config, torch.device("cpu"), warm_start=True)
     sample = comps.dataset[(0, 0, 0)] if isinstance(comps.dataset, SeededSamples) else comps.dataset[0]
     assert np.array_equal(np.asarray(sample["left_degraded"]), np.asarray(sample["left"]))  # k = 1, rgb: I_L' = I_L
+
+
+def test_keep_freed_memory_sets_glibc_malloc_or_says_it_cannot():
+    import platform
+
+    from ivf.training.process import keep_freed_memory
+
+    done = keep_freed_memory()
+    assert done == (platform.libc_ver()[0] == "glibc")  # every Linux CI image here is glibc: the call must work
+    block = torch.empty(8 << 20, dtype=torch.uint8)  # 8 MB, under the raised mmap threshold: still allocatable
+    block.fill_(1)
+    assert int(block[-1]) == 1

@@ -91,8 +91,11 @@ def config_from_args(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     """Train; returns 0 when the run reached --steps or stopped cleanly on a signal (resume with --resume)."""
     from ivf.training import train
+    from ivf.training.process import keep_freed_memory
 
-    result = train(config_from_args(args), stop_at=args.stop_at)
+    config = config_from_args(args)
+    keep_freed_memory()  # this process only trains: reuse freed blocks rather than page-fault fresh ones each step
+    result = train(config, stop_at=args.stop_at)
     if os.environ.get("RANK", "0") == "0":
         state = "stopped" if result.interrupted else "finished"
         print(f"{state} at step {result.step}: {result.out}/model.pt (mean recent loss {result.last_loss:.4g})",

@@ -95,3 +95,30 @@ def worker_start_method() -> str | None:
     threads can deadlock. Elsewhere (Windows) the platform default, spawn, is already safe."""
     return "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else None
 
+
+
+# glibc's mallopt parameters (malloc.h)
+M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD = -1, -2, -3
+MMAP_THRESHOLD_MAX = 32 * 1024 * 1024  # glibc's largest mmap threshold on 64-bit systems
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc's malloc keep and reuse freed memory instead of returning it to the kernel (glibc only; elsewhere
+    a no-op returning False). A CPU training step allocates and frees hundreds of MB in blocks of a few MB (the
+    convex upsampling's B,9,s²,h,w weights, every iteration of both branches); by default glibc serves blocks
+    over its mmap threshold with fresh pages and unmaps them when freed, so every step page-faults and zeroes
+    them again. Raising the mmap threshold to its maximum (32 MB) and the trim threshold far above a step's
+    footprint keeps those blocks in the heap. The process's resident memory then stays near its peak: meant for
+    training processes, set before the model is built."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if not name or platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        settings = ((M_MMAP_THRESHOLD, MMAP_THRESHOLD_MAX), (M_TRIM_THRESHOLD, 1 << 34), (M_TOP_PAD, 256 << 20))
+        return all(libc.mallopt(param, ctypes.c_int(min(value, 2**31 - 1))) == 1 for param, value in settings)
+    except (OSError, AttributeError):
+        return False
