@@ -483,3 +483,31 @@ def test_the_paired_table_compares_each_fine_tune_with_its_start_scene_by_scene(
     assert len(table) == 3  # ft_real has no scores: no row
     assert [c.strip() for c in table[2].strip("|").split("|")] == ["ft", "synth48 k=1", "2 / 3", "-1.000", "-0.500",
                                                                      "-1.00"]
+
+def test_the_refine_stage_starts_every_run_from_its_finished_weights_plus_an_identity_refiner():
+    import recipe_ablation as ra
+    import refine_stage as rs
+    import torch
+    import train_recipe2 as tr
+
+    from ivf.models.checkpoint import read_checkpoint
+    from ivf.training.components import init_model
+    from ivf.training.config import TrainConfig
+
+    ivf_stage = ra.VARIANTS["ref4"][1]  # round 8's run is ivf's stage: the same options
+    assert set(rs.STAGE) <= set(ivf_stage) and "--train-only" in ivf_stage
+    for run in tr.RUNS:
+        args = rs.run_options(run)
+        assert args[:len(tr.RUNS[run])] == tr.RUNS[run] and args[args.index("--lr") + 1] == "1e-3"
+        assert args[args.index("--train-only") + 1] == "refiner"
+        init = args[args.index("--init") + 1]
+        assert Path(init) == tr.committed(run) and Path(init).is_file(), run
+        settings = tuple(args[i + 1] for i, a in enumerate(args) if a == "--set")
+        assert "refine.stride=4" in settings
+        config = TrainConfig(model=args[args.index("--model") + 1], data="unused", steps=1, out="unused", init=init,
+                             settings=settings)
+        own = init_model(config, torch.device("cpu"), warm_start=True).state_dict()
+        source = read_checkpoint(init).state_dict
+        new = {k for k in own if k.startswith("refiner.")}
+        assert new and set(own) - new == set(source), run  # every finished tensor kept, only the refiner is new
+        assert all(torch.equal(own[k], source[k].to(own[k])) for k in source), run
