@@ -14,6 +14,15 @@ def test_data_specs_lose_the_machine_path():
     assert ship.portable_data("corpus:RUNS/corpus_235x304") == "corpus:RUNS/corpus_235x304"
 
 
+def test_init_weights_lose_the_machine_path_in_file_and_card():
+    inside = str(ship.ROOT / "assets" / "checkpoints" / "ivf_small.pt")
+    assert ship.portable_init(f"{inside},/some/machine/igev.pth") == "assets/checkpoints/ivf_small.pt,igev.pth"
+    assert ship.portable_init(None) is None
+    row = ship.init_lines({"init": inside, "commit": "0123456789abcdef"})
+    assert len(row) == 1 and "`--init assets/checkpoints/ivf_small.pt` as of commit 0123456789" in row[0]
+    assert ship.init_lines({}) == []
+
+
 def test_a_milestone_card_of_a_symmetric_run():
     meta = {"data": "synthetic", "steps": 2000, "schedule_steps": 30000, "batch": 4, "crop": [192, 256],
             "iters": 8, "lr": 4e-4, "precision": "bf16", "seed": 0, "degrade_right": False,

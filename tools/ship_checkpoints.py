@@ -131,15 +131,22 @@ def loss_line(rows: list[dict], meta: dict) -> str:
             + ("not recorded" if last is None else f"{float(last):.3f}") + " |")
 
 
+def portable_init(init: str | None) -> str | None:
+    """An `--init` list without this machine's paths: files in the repository relative to it, others by name."""
+    if not init:
+        return init
+    parts = [Path(p) for p in str(init).split(",")]
+    return ",".join(str(p.resolve().relative_to(ROOT)) if p.resolve().is_relative_to(ROOT) else p.name
+                    for p in parts)
+
+
 def init_lines(meta: dict) -> list[str]:
     """The card's warm-start row (a run started with `ivf train --init`): which weights its steps come on top of."""
-    init = meta.get("init")
+    init = portable_init(meta.get("init"))
     if not init:
         return []
-    shown = [str(Path(p).resolve().relative_to(ROOT)) if Path(p).resolve().is_relative_to(ROOT) else Path(p).name
-             for p in str(init).split(",")]
     at = f" as of commit {str(meta['commit'])[:10]}" if meta.get("commit") else ""
-    return [f"| started from | `--init {','.join(shown)}`{at}: every tensor of the same name and shape copied, the "
+    return [f"| started from | `--init {init}`{at}: every tensor of the same name and shape copied, the "
             "others new; this card's steps and schedule come on top of those weights' own training (their card) |"]
 
 
@@ -303,6 +310,7 @@ def main() -> int:
         kind, _, where = spec.partition(":")  # the corpus folder's parent stands for RUNS in the card
         data_root = Path(where).parent if Path(where).is_absolute() else args.root
         obj["meta"]["data"] = portable_data(spec)
+        obj["meta"]["init"] = portable_init(obj["meta"].get("init"))
         obj["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in obj["state_dict"].items()}
         # default inference iterations = the training iterations (8), as the app and the cards' tables use
         obj["config"]["valid_iters"] = int(obj["meta"].get("iters", obj["config"]["valid_iters"]))
