@@ -402,7 +402,7 @@ def test_a_refiner_added_to_weights_starts_as_the_identity_and_trains_on_its_own
 
 def test_refine_settings_are_checked_and_survive_a_checkpoint(tmp_path):
     with pytest.raises(UserError, match="refine.stride"):
-        make_config("igev", "small", refine=__import__("ivf.models.configs", fromlist=["x"]).RefineConfig(stride=3))
+        tiny("igev", settings=["refine.stride=3"])
     model = tiny("igev", settings=["refine.stride=2", "refine.steps=1"])
     save_checkpoint(tmp_path / "m.pt", model)
     back = load("igev", checkpoint=tmp_path / "m.pt")

@@ -75,9 +75,9 @@ class StereoNetwork(nn.Module):
         self.precision = "fp32"
         self.weights_source = "random"  # or the checkpoint the weights came from (set by the loader)
         self._warned_random = False
-        rc = getattr(config, "refine", None)
-        self.refiner = None if rc is None or not rc.stride else DisparityRefiner(
-            rc.stride, rc.steps, rc.feat_ch, rc.hidden, rc.radius, config.max_disp)
+        rc = config.refine
+        self.refiner = DisparityRefiner(rc.stride, rc.steps, rc.feat_ch, rc.hidden, rc.radius,
+                                        config.max_disp) if rc.stride else None
 
     @property
     def default_iters(self) -> int:

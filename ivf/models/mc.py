@@ -42,8 +42,7 @@ class MCStereo(StereoNetwork):
     def _inputs(self, l, ld):
         return ld if self.config.degrade_left else l
 
-    def _refiner_left(self, l, ld):
-        return self._inputs(l, ld)
+    _refiner_left = _inputs  # the refiner matches the left view the correlation branch sees (mc+a: I_L')
 
     def _volumes(self, l, r, ld):
         return {"cor": corr_volume(self, self.config, self._inputs(l, ld), r)[:, 0]}

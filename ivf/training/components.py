@@ -61,14 +61,17 @@ def init_model(config: TrainConfig, device: torch.device, warm_start: bool) -> n
     from ivf.models.checkpoint import read_checkpoint
     from ivf.models.checkpoint import warm_start as copy_matching
 
+    from ivf.models.configs import make_config
+    from ivf.models.settings import apply_settings
+
     paths = [p for p in (config.init or "").split(",") if p] if warm_start else []
+    adds_refiner = bool(apply_settings(make_config(config.model, config.size), config.settings).refine.stride)
+    if len(paths) <= 1 and not (paths and (config.model == "ivf" or adds_refiner)):
+        return ivf.models.load(config.model, checkpoint=paths[0] if paths else None, device=str(device),
+                               size=config.size, precision="fp32", random_weights=not paths,
+                               settings=config.settings)
     model = ivf.models.load(config.model, device=str(device), size=config.size, precision="fp32",
                             random_weights=True, settings=config.settings)
-    if not paths:
-        return model
-    if len(paths) == 1 and config.model != "ivf" and model.refiner is None:
-        return ivf.models.load(config.model, checkpoint=paths[0], device=str(device), size=config.size,
-                               precision="fp32", settings=config.settings)
     from ivf.models.ivf_astereo import add_gru2_corr
 
     # ivf with gru2_corr from ivf weights without it: GRU2's first conv widened, the same function at step 0
