@@ -60,7 +60,6 @@ def init_model(config: TrainConfig, device: torch.device, warm_start: bool) -> n
     import ivf.models
     from ivf.models.checkpoint import read_checkpoint
     from ivf.models.checkpoint import warm_start as copy_matching
-
     from ivf.models.configs import make_config
     from ivf.models.settings import apply_settings
 
