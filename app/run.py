@@ -272,7 +272,8 @@ def run_stream(session: Session, pair: Pair, settings: RunSettings, *, page_id: 
         prep = prepare(pair, settings)
         state = session.new_run(pair, settings, prep.right_given, prep.spec)
         page = PageSink(state, prep)
-        with RerunSink(state, prep, session.viewer_url, probe_xy) as rerun_sink:
+        refined = [n for n in settings.ordered_models() if session.has_refiner(n)]
+        with RerunSink(state, prep, session.viewer_url, probe_xy, refined) as rerun_sink:
             pub = Publisher(state, prep, page, rerun_sink, ViserSink(session.viser, state, prep, page_id),
                             FileSink(state))
             page.warnings += rerun_sink.warnings

@@ -122,7 +122,7 @@ class ModelResult:
     seconds: float = 0.0
     case_seconds: float = 0.0
     label: str = ""
-    iteration_epe: list = field(default_factory=list)  # per record {"cat"|"cor": EPE px} (empty without GT)
+    iteration_epe: list = field(default_factory=list)  # per record {"cat"|"cor"|"ref": EPE px} (empty without GT)
     files: list = field(default_factory=list)  # the downloads written for it (a cached re-run links them)
 
     def light(self) -> "ModelResult":
@@ -223,6 +223,7 @@ class Session:
         self.page_url: str | None = None  # this app's own URL once launched (for links to its files)
         self._models: dict[tuple, Any] = {}
         self._labels: dict[tuple, str] = {}
+        self._refiner: dict[tuple, bool] = {}  # (checkpoint, its mtime) -> has_refiner
         self._heavy = threading.Lock()
         self._tickets = self._served = 0  # requests that asked for / got the heavy lock (the page's queue place)
         self._model_lock = threading.Lock()
@@ -309,6 +310,27 @@ class Session:
             else:
                 self._labels[key] = f"weights: {Path(str(ckpt)).name}"
         return self._models[key], self._labels[key]
+
+    def has_refiner(self, name: str) -> bool:
+        """Whether network `name` runs with a sub-pixel refiner after its GRUs (its checkpoint's config says
+        `refine.stride` > 0), read without building it; False for SGBM, random weights or an unreadable file
+        (whose error the run itself reports)."""
+        ckpt = self.checkpoint_for(name)
+        if name == "sgbm" or ckpt is None:
+            return False
+        try:
+            key = (str(ckpt), Path(ckpt).stat().st_mtime)
+        except OSError:
+            return False
+        if key not in self._refiner:
+            try:
+                from ivf.models.checkpoint import read_checkpoint
+
+                config = read_checkpoint(ckpt).config or {}
+            except (UserError, ImportError):
+                config = {}
+            self._refiner[key] = bool((config.get("refine") or {}).get("stride"))
+        return self._refiner[key]
 
     def preload(self, names, *, phase2_start: int | None = None) -> threading.Thread:
         """Build models in a background thread (construction takes seconds) so the first Run does not wait."""

@@ -13,7 +13,7 @@ from __future__ import annotations
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -121,7 +121,7 @@ class PageSink:
         from ivf.geometry import colorize_disparity
         from ivf.images import disparity_array
 
-        disp = record.disp_cat if record.disp_cat is not None else record.disp_cor
+        disp = next((d for d in (record.disp_ref, record.disp_cat, record.disp_cor) if d is not None), None)
         if disp is not None:
             lo, hi = self.prep.disp_range
             self._image(model, colorize_disparity(disparity_array(disp), vmin=lo, vmax=hi),
@@ -162,12 +162,14 @@ def _spread(conf: np.ndarray) -> tuple[float, float]:
 class RerunSink:
     """The run's recording; opened with the inputs, GT and camera logged; `log` is the ivf.rerun_log.RunLog."""
 
-    def __init__(self, state: RunState, prep, viewer_url: str | None, probe_xy: tuple[int, int]) -> None:
+    def __init__(self, state: RunState, prep, viewer_url: str | None, probe_xy: tuple[int, int],
+                 refined: Sequence[str] = ()) -> None:
         from ivf import rerun_log
 
         pair = state.pair
         self.log = rerun_log.RunLog(state.run_id, state.rrd_path, state.settings.ordered_models(),
-                                    viewer_url=viewer_url, has_gt=pair.gt is not None, disp_range=prep.disp_range)
+                                    viewer_url=viewer_url, has_gt=pair.gt is not None, disp_range=prep.disp_range,
+                                    refined=refined)
         self.warnings = [self.log.viewer_error] if self.log.viewer_error else []
         self.log.log_inputs(pair.left, prep.right_given, prep.right_up, prep.left_degraded)
         self.log.log_probe_pixel(*probe_xy)
@@ -359,10 +361,11 @@ class Publisher:
 
 
 def _branch_epe(rec, gt) -> dict[str, float]:
-    """EPE of an iteration's GRU branches against GT ({} without GT)."""
+    """EPE of an iteration's branches (GRU2 cat, GRU1 cor, or the refiner's ref) against GT ({} without GT)."""
     from ivf.images import disparity_array
     from ivf.metrics import epe
 
     if gt is None:
         return {}
-    return {b: epe(disparity_array(d), gt) for b in ("cat", "cor") if (d := getattr(rec, f"disp_{b}")) is not None}
+    maps = {b: getattr(rec, f"disp_{b}") for b in ("cat", "cor", "ref")}
+    return {b: epe(disparity_array(d), gt) for b, d in maps.items() if d is not None}

@@ -14,8 +14,12 @@ import torch
 class IterationRecord:
     """One refinement iteration (1-based). Tensors are detached, on the CPU, float32.
 
+    A GRU iteration carries disp_cat and/or disp_cor; a step of the sub-pixel refiner (config `refine`, after the
+    last GRU iteration) carries only disp_ref, its iteration numbers going on from the GRUs' (iters + 1, …) with
+    phase 0.
     disp_cat: B,1,H,W  GRU2 / IGEV disparity after this iteration (None for MC-Stereo)
     disp_cor: B,1,H,W  GRU1 / MC-Stereo soft-argmax disparity (None for IGEV)
+    disp_ref: B,1,H,W  the refiner's disparity after this step (None for GRU iterations)
     peaks: B,K,H/s,W/s  multi-peak centres used by GRU1 in this iteration, full-resolution pixels
     peak_weights: B,K,H/s,W/s  softmax mass of each peak's window after the update
     radius: search radius of the lookup, in volume (1/s) levels
@@ -29,6 +33,12 @@ class IterationRecord:
     peaks: torch.Tensor | None = None
     peak_weights: torch.Tensor | None = None
     radius: int | None = None
+    disp_ref: torch.Tensor | None = None
+
+    @property
+    def is_refiner(self) -> bool:
+        """Whether this record is a step of the sub-pixel refiner rather than a GRU iteration."""
+        return self.disp_ref is not None
 
 
 @dataclass

@@ -780,3 +780,29 @@ def test_the_probe_case_volumes_run_on_the_one_forward_thread(session, monkeypat
     monkeypatch.setattr(ivf.probe, "case_volumes", spy)
     list(app_run.run_stream(session, tiny_pair(), settings()))
     assert names and all(n.startswith("ivf-forward") for n in names), names
+
+
+def test_a_network_with_a_refiner_shows_its_steps_after_the_gru_iterations(tmp_path):
+    """A checkpoint whose config has a sub-pixel refiner: the session says so without building it, and the
+    run's recording has the refiner's steps on the iterations after the GRUs', with their EPE."""
+    from ivf.models import load
+    from ivf.models.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    net = load("igev", random_weights=True, settings=["refine.stride=4"])
+    torch.nn.init.normal_(net.refiner.delta.weight, std=0.1)
+    save_checkpoint(tmp_path / "refined.pt", net)
+    session = Session(tmp_path / "runs")
+    assert not session.has_refiner("sgbm")
+    session.set_checkpoint("igev", tmp_path / "refined.pt")
+    assert session.has_refiner("igev")
+    (tmp_path / "broken.pt").write_bytes(b"not a checkpoint")
+    session.set_checkpoint("mc", tmp_path / "broken.pt")
+    assert not session.has_refiner("mc")  # the run itself reports the bad file
+    final = list(app_run.run_stream(session, tiny_pair(), settings(models=("igev",), iters=3)))[-1]
+    path = session.run(final.run_id).rrd_path
+    steps = sorted(ix["iteration"] for ix, _ in entity_rows(path, "/models/igev/iterations/refiner/disparity",
+                                                            "DepthImage:buffer"))
+    assert steps == [4, 5]  # refine.steps = 2 after 3 GRU iterations
+    epe = entity_rows(path, "/models/igev/iterations/epe/refiner", "Scalars:scalars")
+    assert len(epe) == 2 and all(np.isfinite(v[0]) for _, v in epe)

@@ -122,3 +122,17 @@ def test_the_scorer_keeps_numbers_only_and_drops_a_branch_some_record_lacks():
     scorer(IterationRecord(iteration=3, phase=1, disp_cat=_t(GT), disp_cor=_t(GT)))
     assert set(scorer.scores) == {"cat"} and scorer.scores["cat"]["epe"] == pytest.approx([1.0, 0.0, 0.0])
     assert all(isinstance(v, float) for v in scorer.scores["cat"]["slope"])
+
+
+def test_refiner_steps_are_their_own_branch_and_compared_with_the_last_gru_iteration():
+    records = [IterationRecord(iteration=1, phase=1, disp_cat=_t(GT + 2.0), disp_cor=_t(GT + 3.0)),
+               IterationRecord(iteration=2, phase=2, disp_cat=_t(GT + 1.0), disp_cor=_t(GT + 3.0)),
+               IterationRecord(iteration=3, phase=0, disp_ref=_t(GT + 0.5)),
+               IterationRecord(iteration=4, phase=0, disp_ref=_t(GT + 0.25))]
+    scores = iteration_scores(records, GT)  # the refiner's records lack the GRU maps: no branch is dropped
+    assert set(scores) == {"cat", "cor", "ref"}
+    assert scores["cat"]["epe"] == pytest.approx([2.0, 1.0]) and scores["cor"]["epe"] == pytest.approx([3.0, 3.0])
+    assert scores["ref"]["epe"] == pytest.approx([0.5, 0.25])
+    table = format_iteration_table([{"model": "ivf", "factor": 1.0, "color": "gray", "iterations": scores}])
+    ref_line = next(line for line in table.splitlines() if " ref " in line)
+    assert ref_line.endswith("last − last GRU iteration -0.750")  # 0.25 against GRU2's 1.0

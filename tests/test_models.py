@@ -400,6 +400,26 @@ def test_a_refiner_added_to_weights_starts_as_the_identity_and_trains_on_its_own
     assert all(g is None or not g.any() for g in outside)
 
 
+@pytest.mark.parametrize("name", ["ivf", "mc"])
+def test_a_traced_refiner_reports_its_steps_after_the_gru_iterations(name):
+    left, right, _ = pair()
+    model = tiny(name, settings=["refine.stride=4"]).eval()
+    torch.nn.init.normal_(model.refiner.delta.weight, std=0.1)  # not the identity: each step moves
+    streamed = []
+    with torch.no_grad():
+        pred = model(left, right, iters=2, trace=True, on_iteration=streamed.append)
+    assert [r.iteration for r in pred.trace] == [1, 2, 3, 4] and streamed == pred.trace
+    gru, ref = pred.trace[:2], pred.trace[2:]
+    assert not any(r.is_refiner for r in gru) and all(r.is_refiner and r.phase == 0 for r in ref)
+    assert all(r.disp_cat is None and r.disp_cor is None for r in ref)
+    assert tuple(ref[0].disp_ref.shape) == tuple(pred.disparity.shape)  # unpadded, full resolution
+    assert torch.equal(ref[-1].disp_ref, pred.disparity)  # the last step is the output
+    last_gru = gru[-1].disp_cat if gru[-1].disp_cat is not None else gru[-1].disp_cor
+    assert not torch.allclose(ref[0].disp_ref, last_gru)
+    with torch.no_grad():
+        assert model(left, right, iters=2).trace is None  # untraced: no records
+
+
 def test_refine_settings_are_checked_and_survive_a_checkpoint(tmp_path):
     with pytest.raises(UserError, match="refine.stride"):
         tiny("igev", settings=["refine.stride=3"])

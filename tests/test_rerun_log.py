@@ -154,6 +154,28 @@ def test_models_without_phases_get_a_single_phase_path(tmp_path):
     assert "/models/igev/iterations/gru2_cat/single_phase/disparity" in entities(path)
 
 
+def _view_origins(container):
+    for child in getattr(container, "contents", None) or []:
+        if hasattr(child, "origin"):
+            yield str(child.origin)
+        yield from _view_origins(child)
+
+
+def test_refiner_steps_have_their_own_entity_and_view(tmp_path):
+    path = tmp_path / "refined.rrd"
+    step = IterationRecord(iteration=7, phase=0, disp_ref=torch.full((1, 1, H, W), 5.0))
+    with rl.RunLog("r", path, ["ivf"], has_gt=True, refined=["ivf"]) as log:
+        log.log_iteration("ivf", record(6, 2))
+        log.log_iteration("ivf", step, epe={"ref": 0.25})
+    got = rows(path, "/models/ivf/iterations/refiner/disparity", "DepthImage:buffer")
+    assert [ix["iteration"] for ix, _ in got] == [7]
+    assert np.allclose(depth_array(path, "/models/ivf/iterations/refiner/disparity"), 5.0)
+    assert [ix["iteration"] for ix, _ in rows(path, "/models/ivf/iterations/phase", "Scalars:scalars")] == [6]
+    assert [v[0] for _, v in rows(path, "/models/ivf/iterations/epe/refiner", "Scalars:scalars")] == [0.25]
+    shown = set(_view_origins(rl.run_blueprint(["ivf", "mc+a"], refined=["ivf"]).root_container))
+    assert "models/ivf/iterations/refiner" in shown and "models/mc_a/iterations/refiner" not in shown
+
+
 def test_entity_names_are_sanitised():
     assert rl.model_entity("mc+a") == "mc_a"
     assert rl.iteration_path("mc+a", "cor", 0) == "models/mc_a/iterations/gru1_cor/single_phase/disparity"

@@ -101,6 +101,7 @@ def main() -> int:
             records = []
             hook = records.append if args.per_iteration and isinstance(model, torch.nn.Module) else None
             disp, _, _ = predict_disparity(model, scene.left, right, on_iteration=hook)
+            records = [r for r in records if not r.is_refiner]  # the GRU iterations only
             if records and records[0].disp_cat is not None:
                 by_iter.setdefault((name, k), []).append(
                     [scene_stats(r.disp_cat[0, 0].numpy(), scene.disp, mask, args.window) for r in records])

@@ -1,9 +1,10 @@
 """Scores of every refinement iteration (`ivf eval --per-iteration`): what the GRU iterations of each branch add.
 
 Each network reports its per-iteration disparities through the model contract's `on_iteration` callback
-(`IterationRecord.disp_cat`: GRU2 / IGEV, `disp_cor`: GRU1 / MC-Stereo), at full resolution. Per scene and
-branch this gives the EPE and the disparity slope (ivf.metrics) after iteration 1, 2, …; the summary is their
-mean over scenes, like every other metric of `ivf eval`. SGBM has no iterations and no entry.
+(`IterationRecord.disp_cat`: GRU2 / IGEV, `disp_cor`: GRU1 / MC-Stereo; `disp_ref`: each step of a sub-pixel
+refiner after them, branch "ref"), at full resolution. Per scene and branch this gives the EPE and the disparity
+slope (ivf.metrics) after iteration 1, 2, …; the summary is their mean over scenes, like every other metric of
+`ivf eval`. SGBM has no iterations and no entry.
 """
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ import numpy as np
 from ivf.metrics import MAX_DISP
 from ivf.prediction import IterationRecord
 
-BRANCHES = {"cat": "disp_cat", "cor": "disp_cor"}  # branch -> IterationRecord field (GRU2 / IGEV, GRU1 / MC)
+GRU_BRANCHES = {"cat": "disp_cat", "cor": "disp_cor"}  # branch -> IterationRecord field (GRU2 / IGEV, GRU1 / MC)
+BRANCHES = {**GRU_BRANCHES, "ref": "disp_ref"}  # and the refiner's steps (config `refine`)
 ITERATION_METRICS = ("epe", "slope")
 
 
@@ -26,7 +28,8 @@ class IterationScorer:
 
     `scores`: {branch: {"epe": [after iteration 1, 2, …], "slope": [...]}} for the branches every record carries
     (disparities B,1,H,W, the first batch element scored, full-res px; gt_px: H,W, NaN = unknown); a value is
-    None when it cannot be computed (no valid pixel, constant gt)."""
+    None when it cannot be computed (no valid pixel, constant gt). GRU iterations and refiner steps are counted
+    apart: "ref" holds one value per refiner step."""
 
     def __init__(self, gt_px: np.ndarray, max_disp: float = MAX_DISP):
         self.gt_px, self.max_disp = gt_px, max_disp
@@ -36,7 +39,8 @@ class IterationScorer:
     def __call__(self, record: IterationRecord) -> None:
         from ivf.metrics import compute_metrics
 
-        for branch, field in BRANCHES.items():
+        kinds = {"ref": BRANCHES["ref"]} if record.is_refiner else GRU_BRANCHES
+        for branch, field in kinds.items():
             disp = getattr(record, field)
             if disp is None or branch in self._skipped:
                 self._skipped.add(branch)
@@ -72,16 +76,21 @@ def format_iteration_table(summary: Sequence[Mapping[str, Any]], key: str = "epe
         raise ValueError(f"key must be one of {ITERATION_METRICS}, got {key!r}")
     lines = []
     for entry in summary:
-        for branch, scores in (entry.get("iterations") or {}).items():
+        iterations = entry.get("iterations") or {}
+        for branch, scores in iterations.items():
             values = scores[key]
             cells = " ".join("-" if v is None else f"{v:.2f}" if key == "epe" else f"{v:.3f}" for v in values)
-            first, last = values[0], values[-1]
-            change = "" if first is None or last is None else f"   last − first {last - first:+.3f}"
+            first, last, what = values[0], values[-1], "first"
+            if branch == "ref":  # what the refiner adds: against the last GRU iteration of the final branch
+                gru = next((iterations[b][key] for b in GRU_BRANCHES if b in iterations), None)
+                first, what = (gru[-1] if gru else None), "last GRU iteration"
+            change = "" if first is None or last is None else f"   last − {what} {last - first:+.3f}"
             lines.append(f"{entry['model']:>5} {branch} k={entry['factor']:g} {entry['color']}: {cells}{change}")
     if not lines:
         return ""
     unit = "EPE (px)" if key == "epe" else "disparity slope"
-    return f"{unit} after each refinement iteration, mean over scenes (cat: GRU2 / IGEV, cor: GRU1 / MC)\n" + \
+    return (f"{unit} after each refinement iteration, mean over scenes (cat: GRU2 / IGEV, cor: GRU1 / MC, "
+            "ref: each step of the sub-pixel refiner after them)\n") + \
         "\n".join(lines)
 
 

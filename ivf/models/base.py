@@ -53,11 +53,12 @@ class Recorder:
         return None if x is None else self.padder.unpad(x).detach().float().cpu()
 
     def add(self, iteration: int, phase: int, disp_cat=None, disp_cor=None, peaks=None, weights=None,
-            radius=None) -> None:
+            radius=None, disp_ref=None) -> None:
         rec = IterationRecord(
             iteration=iteration, phase=phase, disp_cat=self._img(disp_cat), disp_cor=self._img(disp_cor),
             peaks=None if peaks is None else (peaks.detach().float() * self.stride).cpu(),
-            peak_weights=None if weights is None else weights.detach().float().cpu(), radius=radius)
+            peak_weights=None if weights is None else weights.detach().float().cpu(), radius=radius,
+            disp_ref=self._img(disp_ref))
         self.records.append(rec)
         if self.callback is not None:
             self.callback(rec)
@@ -141,6 +142,9 @@ class StereoNetwork(nn.Module):
                 steps = self.refiner(self._refiner_left(l, ld), r, pred.disparity)  # B,1,H,W each
                 pred.disparity = steps[-1]
                 pred.disp_refine_seq = steps if self.training else steps[-1:]
+                if rec.enabled:  # its steps go on the GRUs' iteration count
+                    for j, d in enumerate(steps):
+                        rec.add(iters + j + 1, 0, disp_ref=d)
         unpad = padder.unpad
         pred.disparity = unpad(pred.disparity).float()
         pred.disp_init = None if pred.disp_init is None else unpad(pred.disp_init).float()

@@ -10,6 +10,8 @@ Entity tree of a run (one global `iteration` sequence timeline; everything else 
     world/camera/<m>/disparity, .../error, .../confidence   DepthImage (disparity px, |d - gt| px, [0, 1])
                                                         under the left camera's pinhole (gt: the GT map)
     models/<m>/iterations/<branch>/phase<p>/disparity   DepthImage per iteration (branch gru2_cat / gru1_cor)
+    models/<m>/iterations/refiner/disparity             DepthImage per step of a sub-pixel refiner (config
+                                                        `refine`), on the iterations after the GRUs' last
     models/<m>/iterations/peaks/phase<p>/k<j>           DepthImage of the j-th multi-peak centre (px, 1/s)
     models/<m>/iterations/radius, .../phase             Scalars per iteration
     models/<m>/iterations/negative/<branch>             Scalars: % of pixels estimated below 0 px (drawn as

@@ -8,7 +8,7 @@ import rerun.blueprint as rrb
 APPLICATION_ID = "ivf-astereo"
 TIMELINE = "iteration"
 SWEEP_TIMELINE = "factor_x100"
-BRANCHES = {"cat": "gru2_cat", "cor": "gru1_cor"}  # IterationRecord field suffix -> entity name
+BRANCHES = {"cat": "gru2_cat", "cor": "gru1_cor", "ref": "refiner"}  # IterationRecord field suffix -> entity name
 CASE_COLORS = {"ideal": (46, 160, 67), "asym": (220, 50, 47), "degraded": (38, 139, 210)}
 MODEL_COLORS = [(230, 159, 0), (86, 180, 233), (0, 158, 115), (204, 121, 167), (213, 94, 0), (240, 228, 66)]
 
@@ -31,17 +31,22 @@ def map_path(model: str, kind: str) -> str:
 
 
 def iteration_path(model: str, branch: str, phase: int) -> str:
-    """Path of one branch's per-iteration disparity, e.g. models/ivf/iterations/gru2_cat/phase1/disparity."""
+    """Path of one branch's per-iteration disparity, e.g. models/ivf/iterations/gru2_cat/phase1/disparity; the
+    refiner's steps (branch "ref") have no phase: models/ivf/iterations/refiner/disparity."""
+    if branch == "ref":
+        return f"models/{model_entity(model)}/iterations/{BRANCHES[branch]}/disparity"
     return f"models/{model_entity(model)}/iterations/{BRANCHES[branch]}/{phase_entity(phase)}/disparity"
 
 
 
-def run_blueprint(models: Sequence[str], *, has_gt: bool = False) -> rrb.Blueprint:
+def run_blueprint(models: Sequence[str], *, has_gt: bool = False, refined: Sequence[str] = ()) -> rrb.Blueprint:
     """Default layout of a run: inputs | per-model outputs (| GT) over iterations | cost probe | 3D + metrics.
 
-    Iteration and probe tabs are made for the iterative networks only (SGBM has neither)."""
+    Iteration and probe tabs are made for the iterative networks only (SGBM has neither); the networks named in
+    `refined` (those with a sub-pixel refiner) get a view of its steps beside their GRU branches."""
     ms = [model_entity(m) for m in models]
     nets = [m for m in ms if m != "sgbm"]
+    refined_entities = {model_entity(m) for m in refined}
     inputs = rrb.Tabs(
         rrb.Spatial2DView(origin="inputs/left", name="left (click target)"),
         rrb.Spatial2DView(origin="inputs/right", name="right as given"),
@@ -63,7 +68,8 @@ def run_blueprint(models: Sequence[str], *, has_gt: bool = False) -> rrb.Bluepri
     if nets:
         per_model_iters = []
         for m in nets:
-            views = [rrb.Spatial2DView(origin=f"models/{m}/iterations/{b}", name=f"{m} {b}") for b in BRANCHES.values()]
+            shown = [b for key, b in BRANCHES.items() if key != "ref" or m in refined_entities]
+            views = [rrb.Spatial2DView(origin=f"models/{m}/iterations/{b}", name=f"{m} {b}") for b in shown]
             views.append(rrb.TimeSeriesView(origin=f"models/{m}/iterations", name=f"{m} radius / phase / EPE",
                                             contents=["$origin/radius", "$origin/phase", "$origin/epe/**",
                                                       "$origin/negative/**"]))

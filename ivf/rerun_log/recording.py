@@ -156,7 +156,7 @@ class RunLog(_Stream):
 
     def __init__(self, run_id: str, rrd_path: str | Path, models: Sequence[str], *,
                  viewer_url: str | None = None, has_gt: bool = False, iteration_max_side: int = 320,
-                 disp_range: tuple[float, float] | None = None) -> None:
+                 disp_range: tuple[float, float] | None = None, refined: Sequence[str] = ()) -> None:
         if iteration_max_side < 8:
             raise ValueError(f"iteration_max_side must be >= 8, got {iteration_max_side}")
         self.run_id = run_id
@@ -164,7 +164,7 @@ class RunLog(_Stream):
         self.rrd_path.parent.mkdir(parents=True, exist_ok=True)
         self.iteration_max_side = iteration_max_side
         self.disp_range = disp_range
-        self._open(run_id, self.rrd_path, viewer_url, run_blueprint(models, has_gt=has_gt))
+        self._open(run_id, self.rrd_path, viewer_url, run_blueprint(models, has_gt=has_gt, refined=refined))
         self.rec.log("world", rr.ViewCoordinates.RDF, static=True)
         for m in models:
             self._series_style(m)
@@ -232,10 +232,11 @@ class RunLog(_Stream):
         self._static(map_path(model, "confidence"), self._disp_image(_map2d(confidence), "viridis", rng=(0.0, 1.0)))
 
     def log_iteration(self, model: str, record: IterationRecord, *, epe: Mapping[str, float] | None = None) -> None:
-        """One refinement iteration on the `iteration` timeline: D_cat^i, D_cor^i, peaks, radius, phase.
+        """One refinement iteration on the `iteration` timeline: D_cat^i, D_cor^i, peaks, radius, phase — or one
+        step of the sub-pixel refiner (its disparity, under models/<m>/iterations/refiner; no phase or radius).
 
         Maps are logged at most `iteration_max_side` px on the long side (values stay full-res pixels).
-        epe: optional {"cat": float, "cor": float} EPE of each branch's disparity against GT.
+        epe: optional {"cat": float, "cor": float, "ref": float} EPE of each branch's disparity against GT.
         """
         m = model_entity(model)
         self.rec.set_time(TIMELINE, sequence=int(record.iteration))
@@ -255,7 +256,8 @@ class RunLog(_Stream):
                                                                         self.iteration_max_side)))
         if record.radius is not None:
             self.rec.log(f"models/{m}/iterations/radius", rr.Scalars(float(record.radius)))
-        self.rec.log(f"models/{m}/iterations/phase", rr.Scalars(float(record.phase)))
+        if not record.is_refiner:
+            self.rec.log(f"models/{m}/iterations/phase", rr.Scalars(float(record.phase)))
         for branch, value in (epe or {}).items():
             if value is not None and np.isfinite(value):
                 self.rec.log(f"models/{m}/iterations/epe/{BRANCHES[branch]}", rr.Scalars(float(value)))
