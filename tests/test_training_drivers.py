@@ -511,3 +511,33 @@ def test_the_refine_stage_starts_every_run_from_its_finished_weights_plus_an_ide
         new = {k for k in own if k.startswith("refiner.")}
         assert new and set(own) - new == set(source), run  # every finished tensor kept, only the refiner is new
         assert all(torch.equal(own[k], source[k].to(own[k])) for k in source), run
+
+
+def _scores(path: Path, epe: tuple[float, float], median_k1: float) -> None:
+    import json
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = [{"model": "igev", "factor": k, "color": "gray", "epe": e, "median": median_k1 + (k > 1)}
+            for k, e in zip((1.0, 4.0), epe)]
+    path.write_text(json.dumps({"summary": rows}))
+
+
+@pytest.mark.parametrize("stage_precision, stage_epe, promoted", [
+    (0.45, (2.5, 2.6), True),     # 0.05 px better precision, lower mean
+    (0.48, (2.5, 2.6), False),    # only 0.02 px better: below the rule's 0.03
+    (0.40, (2.7, 2.8), False),    # much better precision, but a higher mean
+])
+def test_refine_promotion_applies_the_written_rule_to_synthetic_scores(tmp_path, capsys, monkeypatch,
+                                                                        stage_precision, stage_epe, promoted):
+    import refine_promotion as rp
+
+    for name in rp.SETS:
+        _scores(rp.start_file("igev", name, tmp_path), (2.6, 2.7), 0.50)
+        _scores(rp.stage_file("igev", name, 8000, tmp_path), stage_epe, stage_precision)
+    monkeypatch.setattr(sys, "argv", ["refine_promotion", "--runs", "igev", "--results", str(tmp_path)])
+    assert rp.main() == 0
+    out = capsys.readouterr().out
+    assert ("igev: PROMOTE" in out) == promoted and "| igev | start (step 30,000) | 2.600 | 2.700 |" in out
+    monkeypatch.setattr(sys, "argv", ["refine_promotion", "--runs", "mc", "--results", str(tmp_path)])
+    with pytest.raises(SystemExit, match="no scores at"):
+        rp.main()

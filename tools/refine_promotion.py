@@ -1,0 +1,95 @@
+"""The refine stage's promotion rule (README "Recipe ablations", written before the stage's scores existed),
+applied to the committed held-out synthetic scores only.
+
+    .venv/bin/python tools/refine_promotion.py [--runs ivf,igev,mc,mc+a,igev_sym] [--step 8000]
+
+For each run it reads its start's scores (docs/results/recipe2/<run>_small/synthval_<set>_step030000.json: the
+30,000-step weights the stage started from) and the stage's (docs/results/refine_stage/<run>_small/
+synthval_<set>_step<STEP>.json; ivf's stage is recipe-ablation round 8's `ref4` run, docs/results/ablation_r8/),
+prints the four EPE cells (plain / realistic set x k = 1 / 4), their mean and the precision cell (plain set, k = 1,
+the mean over scenes of each scene's median EPE), and the verdict: promote if the precision cell is at least
+0.03 px lower and the mean of the four cells not higher. The real scenes are never read here.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent.parent / "docs" / "results"
+RUNS = ("ivf", "igev", "mc", "mc+a", "igev_sym")
+SETS = ("plain", "real")
+FACTORS = (1.0, 4.0)
+START_STEP = 30000
+MIN_GAIN = 0.03  # px the precision cell must drop by
+# runs whose stage was scored elsewhere: set -> file (ivf's stage is round 8's ref4 run itself)
+STAGE_FILES = {"ivf": {"plain": "ablation_r8/ref4_synth48.json", "real": "ablation_r8/ref4_synthreal48.json"}}
+
+
+def start_file(run: str, name: str, results: Path = RESULTS) -> Path:
+    return results / "recipe2" / f"{run}_small" / f"synthval_{name}_step{START_STEP:06d}.json"
+
+
+def stage_file(run: str, name: str, step: int, results: Path = RESULTS) -> Path:
+    if run in STAGE_FILES:
+        return results / STAGE_FILES[run][name]
+    return results / "refine_stage" / f"{run}_small" / f"synthval_{name}_step{step:06d}.json"
+
+
+def cells(files: dict[str, Path]) -> dict:
+    """{"epe": {(set, k): mean EPE}, "mean": their mean, "precision": plain k=1 median} from the summaries of
+    one `ivf eval` JSON per set (grey right view, the model's single summary row per k)."""
+    epe, precision = {}, None
+    for name, path in files.items():
+        if not path.is_file():
+            raise SystemExit(f"refine_promotion: no scores at {path}: finish and score the stage first "
+                             "(tools/refine_stage.py)")
+        rows = {r["factor"]: r for r in json.loads(path.read_text())["summary"] if r["color"] == "gray"}
+        for k in FACTORS:
+            if k not in rows:
+                raise SystemExit(f"refine_promotion: {path} has no k={k:g} row")
+            epe[(name, k)] = float(rows[k]["epe"])
+        if name == "plain":
+            precision = float(rows[1.0]["median"])
+    return {"epe": epe, "mean": sum(epe.values()) / len(epe), "precision": precision}
+
+
+def promote(start: dict, stage: dict) -> bool:
+    """The rule: the precision cell at least MIN_GAIN px lower and the four cells' mean not higher."""
+    return stage["precision"] <= start["precision"] - MIN_GAIN and stage["mean"] <= start["mean"]
+
+
+def line(label: str, c: dict) -> str:
+    four = " | ".join(f"{c['epe'][(s, k)]:.3f}" for s in SETS for k in FACTORS)
+    return f"| {label} | {four} | {c['mean']:.3f} | {c['precision']:.3f} |"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--runs", default=",".join(RUNS))
+    ap.add_argument("--step", type=int, default=8000, help="the stage's last step (the end of its schedule)")
+    ap.add_argument("--results", type=Path, default=RESULTS)
+    args = ap.parse_args()
+    runs = [r for r in args.runs.split(",") if r]
+    if any(r not in RUNS for r in runs):
+        ap.error(f"--runs: choose from {', '.join(RUNS)}")
+    print("held-out synthetic EPE px, grey right view (plain / realistic set x k = 1 / 4), their mean, and the "
+          "precision cell (plain k=1 mean of per-scene medians)\n")
+    print("| run | weights | plain k=1 | plain k=4 | real k=1 | real k=4 | mean | precision |\n|---|---|---|---|"
+          "---|---|---|---|")
+    verdicts = {}
+    for run in runs:
+        start = cells({s: start_file(run, s, args.results) for s in SETS})
+        stage = cells({s: stage_file(run, s, args.step, args.results) for s in SETS})
+        print(line(f"{run} | start (step {START_STEP:,})", start))
+        print(line(f"{run} | refine stage (step {args.step:,})", stage))
+        verdicts[run] = promote(start, stage)
+    print()
+    for run, ok in verdicts.items():
+        print(f"{run}: {'PROMOTE' if ok else 'keep its 30,000-step weights'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
