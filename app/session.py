@@ -324,12 +324,11 @@ class Session:
             return False
         if key not in self._refiner:
             try:
-                from ivf.models.checkpoint import read_checkpoint
+                import ivf.models
 
-                config = read_checkpoint(ckpt).config or {}
+                self._refiner[key] = ivf.models.checkpoint_has_refiner(ckpt)
             except (UserError, ImportError):
-                config = {}
-            self._refiner[key] = bool((config.get("refine") or {}).get("stride"))
+                self._refiner[key] = False
         return self._refiner[key]
 
     def preload(self, names, *, phase2_start: int | None = None) -> threading.Thread:

@@ -427,3 +427,7 @@ def test_refine_settings_are_checked_and_survive_a_checkpoint(tmp_path):
     save_checkpoint(tmp_path / "m.pt", model)
     back = load("igev", checkpoint=tmp_path / "m.pt")
     assert back.config.refine == model.config.refine and back.refiner.stride == 2 and back.refiner.steps == 1
+    from ivf.models import checkpoint_has_refiner
+
+    save_checkpoint(tmp_path / "plain.pt", tiny("igev"))
+    assert checkpoint_has_refiner(tmp_path / "m.pt") and not checkpoint_has_refiner(tmp_path / "plain.pt")

@@ -42,6 +42,16 @@ def default_checkpoint(name: str, size: str = "small") -> Path | None:
     return None
 
 
+def checkpoint_has_refiner(path: str | Path) -> bool:
+    """Whether the network in one of our checkpoint files runs a sub-pixel refiner after its GRUs (its stored
+    config has `refine.stride` > 0), read without building it; False for official bare state dicts. A file that
+    cannot be read raises UserError."""
+    from ivf.models.checkpoint import read_checkpoint
+
+    config = read_checkpoint(path).config or {}
+    return bool((config.get("refine") or {}).get("stride"))
+
+
 def load(name: str, checkpoint: str | Path | None = None, device: str = "cpu", size: str = "small",
          precision: str = "fp32", *, random_weights: bool = False, quiet: bool = False,
          settings: Sequence[str] = (), **overrides):
