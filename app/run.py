@@ -211,8 +211,9 @@ def _stream_model(session, state: RunState, prep: Prepared, pub: Publisher, page
                 last = time.perf_counter()
                 page.preview(name, obj)
                 phase = f" (phase {obj.phase})" if obj.phase else ""
-                yield page.update(f"{name}: iteration {obj.iteration}/{settings.iters}{phase}", t0,
-                                  stage="iteration", model=name, iteration=obj.iteration)
+                step = (f"refiner step {obj.iteration - settings.iters} after the {settings.iters} iterations"
+                        if obj.is_refiner else f"iteration {obj.iteration}/{settings.iters}{phase}")
+                yield page.update(f"{name}: {step}", t0, stage="iteration", model=name, iteration=obj.iteration)
         else:
             result, cached = obj
             if not cached:

@@ -125,7 +125,7 @@ class PageSink:
         if disp is not None:
             lo, hi = self.prep.disp_range
             self._image(model, colorize_disparity(disparity_array(disp), vmin=lo, vmax=hi),
-                        f"{model} · iteration {record.iteration}")
+                        f"{model} · " + ("refiner step" if record.is_refiner else f"iteration {record.iteration}"))
 
     def publish(self, p: Published) -> None:
         from ivf.geometry import colorize_confidence, colorize_disparity, colorize_error
