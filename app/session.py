@@ -315,8 +315,8 @@ class Session:
         """Whether network `name` runs with a sub-pixel refiner after its GRUs (its checkpoint's config says
         `refine.stride` > 0), read without building it; False for SGBM, random weights or an unreadable file
         (whose error the run itself reports)."""
-        ckpt = self.checkpoint_for(name)
-        if name == "sgbm" or ckpt is None:
+        ckpt = self.checkpoint_for(name)  # None for SGBM and random weights
+        if ckpt is None:
             return False
         try:
             key = (str(ckpt), Path(ckpt).stat().st_mtime)

@@ -152,6 +152,7 @@ def test_models_without_phases_get_a_single_phase_path(tmp_path):
     with rl.RunLog("r", path, ["igev"]) as log:
         log.log_iteration("igev", rec)
     assert "/models/igev/iterations/gru2_cat/single_phase/disparity" in entities(path)
+    assert "/models/igev/iterations/epe/refiner" not in entities(path)  # no refiner: no series styled for one
 
 
 def _view_origins(container):

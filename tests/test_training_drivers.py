@@ -513,6 +513,21 @@ def test_the_refine_stage_starts_every_run_from_its_finished_weights_plus_an_ide
         assert all(torch.equal(own[k], source[k].to(own[k])) for k in source), run
 
 
+def test_the_refine_stage_finishes_scores_and_ships_each_run_before_the_next(tmp_path, monkeypatch):
+    import refine_stage as rs
+
+    calls = []
+    monkeypatch.setattr(rs.subprocess, "run", lambda cmd, **kw: subprocess.CompletedProcess(cmd, 0))  # corpora
+    monkeypatch.setattr(rs, "train_round_robin", lambda runs, *a, **kw: calls.append(("train", *runs)) or 0)
+    monkeypatch.setattr(rs, "evaluate_milestones", lambda model, run, *a: calls.append(("score", run.name)))
+    monkeypatch.setattr(rs, "ship", lambda run, *a: calls.append(("ship", run)))
+    monkeypatch.setattr(sys, "argv", ["refine_stage", "--root", str(tmp_path), "--runs", "igev,mc",
+                                      "--ship", str(tmp_path / "out")])
+    assert rs.main() == 0
+    assert calls == [("train", "igev"), ("score", "igev_small"), ("ship", "igev"),
+                     ("train", "mc"), ("score", "mc_small"), ("ship", "mc")]
+
+
 def _scores(path: Path, epe: tuple[float, float], median_k1: float) -> None:
     import json
 

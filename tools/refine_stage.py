@@ -9,8 +9,9 @@ milestone), gets `--set refine.stride=4` (ivf.nn.refine: a refiner that starts a
 (train_recipe2.RUNS: mc+a's inputs, igev_sym's symmetric augmentation) and round 8's shared ones: BatchNorm frozen,
 peak lr 1e-3, OneCycle over --steps, seed 0, the plain corpus in the same order for every run
 (recipe_ablation.recipe). ivf's stage is round 8's own run (recipe_ablation `ref4`: the same options, seed, data and
-order), committed as assets/checkpoints/milestones/refine/ivf_small.pt, so the default runs are the other four. Runs
-live in RUNS/refine_stage/<run>_small (resumable: rerun the same command). Each finished run is scored on both
+order), committed as assets/checkpoints/milestones/refine/ivf_small.pt, so the default runs are the other four,
+trained one after the other, each to its end in --chunk turns. Runs live in RUNS/refine_stage/<run>_small
+(resumable: rerun the same command; a finished run is skipped). Each finished run is scored on both
 held-out synthetic sets (RUN/synthval_<plain|real>_stepNNNNNN.json, copied to docs/results/refine_stage/, as the
 long runs' milestones). With --ship DIR the finished weights are copied as fp16 files with model cards into DIR
 (tools/ship_checkpoints.py; igev_sym in DIR/igev_sym), which tools/final_eval.py reads with --weights DIR --steps
@@ -68,15 +69,15 @@ def main() -> int:
                 gen + [str(sets["real"])] + REAL_SYNTH):
         if subprocess.run(cmd).returncode != 0:
             return 1
-    runs = {n: args.root / "refine_stage" / f"{n}_small" for n in names}
     base = [sys.executable, "-m", "ivf.cli", "train", "--threads", str(args.threads), "--data", f"corpus:{corpus}"]
-    if train_round_robin(runs, args.steps, args.chunk, base, run_args={n: run_options(n) for n in names},
-                         recipe_of=recipe) != 0:
-        return 1
-    for n in names:  # held-out scores of the finished stage, also kept in docs/results/refine_stage/<run>_small/
-        evaluate_milestones(RUNS[n][1], runs[n], sets, args.threads, RESULTS / "refine_stage")
+    for n in names:  # one run to its end before the next: each is scored and shipped as soon as it is done
+        run = args.root / "refine_stage" / f"{n}_small"
+        if train_round_robin({n: run}, args.steps, args.chunk, base, run_args={n: run_options(n)},
+                             recipe_of=recipe) != 0:
+            return 1
+        evaluate_milestones(RUNS[n][1], run, sets, args.threads, RESULTS / "refine_stage")  # kept in the repo too
         if args.ship:
-            ship(n, runs[n], args.ship, args.steps)
+            ship(n, run, args.ship, args.steps)
     return 0
 
 

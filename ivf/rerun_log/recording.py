@@ -167,7 +167,7 @@ class RunLog(_Stream):
         self._open(run_id, self.rrd_path, viewer_url, run_blueprint(models, has_gt=has_gt, refined=refined))
         self.rec.log("world", rr.ViewCoordinates.RDF, static=True)
         for m in models:
-            self._series_style(m)
+            self._series_style(m, refined=m in refined)
 
     # -- context manager
     def __enter__(self) -> "RunLog":
@@ -185,16 +185,19 @@ class RunLog(_Stream):
         kw = {"depth_range": [float(rng[0]), float(rng[1])]} if rng is not None else {}
         return rr.DepthImage(_depth(disp), meter=1.0, colormap=colormap, **kw)
 
-    def _series_style(self, model: str) -> None:
+    def _series_style(self, model: str, *, refined: bool = False) -> None:
         if model == "sgbm":  # no iterations: no radius / phase / EPE series in its recording
             return
         base = f"models/{model_entity(model)}/iterations"
         self._static(f"{base}/radius", rr.SeriesLines(names="radius (levels)", colors=[(120, 120, 120)]))
         self._static(f"{base}/phase", rr.SeriesLines(names="phase", colors=[(200, 200, 200)]))
-        for i, (_, b) in enumerate(BRANCHES.items()):
+        n = len(BRANCHES)  # EPE series take the first n colours, the negative shares the next n: none shared
+        for i, (key, b) in enumerate(BRANCHES.items()):
+            if key == "ref" and not refined:  # no refiner: no series of its steps
+                continue
             self._static(f"{base}/epe/{b}", rr.SeriesLines(names=f"EPE {b}", colors=[MODEL_COLORS[i]]))
             self._static(f"{base}/negative/{b}", rr.SeriesLines(names=f"% pixels < 0 px ({b}; shown as no data)",
-                                                                colors=[MODEL_COLORS[i + 2]]))
+                                                                colors=[MODEL_COLORS[i + n]]))
 
     # -- inputs
     def log_inputs(self, left: np.ndarray, right: np.ndarray, right_up: np.ndarray | None = None,
