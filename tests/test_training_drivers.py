@@ -556,3 +556,24 @@ def test_refine_promotion_applies_the_written_rule_to_synthetic_scores(tmp_path,
     monkeypatch.setattr(sys, "argv", ["refine_promotion", "--runs", "mc", "--results", str(tmp_path)])
     with pytest.raises(SystemExit, match="no scores at"):
         rp.main()
+
+
+def test_refine_promotion_test_steps_keeps_the_trained_count_unless_the_rule_says_otherwise(tmp_path, capsys,
+                                                                                             monkeypatch):
+    import refine_promotion as rp
+
+    def c(precision, mean):
+        return {"precision": precision, "mean": mean}
+
+    trained = c(0.50, 3.0)
+    assert rp.choose_steps(trained, {3: c(0.49, 2.9), 4: c(0.40, 3.1)}) is None  # 3 too small a gain, 4 a higher mean
+    assert rp.choose_steps(trained, {3: c(0.46, 3.0), 4: c(0.45, 2.9)}) == 3     # 4 not another 0.03 px better
+    assert rp.choose_steps(trained, {3: c(0.46, 3.0), 4: c(0.42, 2.9)}) == 4
+    for name in rp.SETS:
+        _scores(rp.stage_file("igev", name, 8000, tmp_path), (2.5, 2.6), 0.50)
+        _scores(rp.steps_file("igev", name, 3, tmp_path), (2.5, 2.6), 0.45)
+    monkeypatch.setattr(sys, "argv", ["refine_promotion", "--runs", "igev", "--results", str(tmp_path),
+                                      "--test-steps", "3"])
+    assert rp.main() == 0
+    out = capsys.readouterr().out
+    assert "| igev | 3 | 2.500 | 2.600 |" in out and "igev: refine.steps=3 at test time" in out

@@ -1,7 +1,7 @@
 """The refine stage's promotion rule (README "Recipe ablations", written before the stage's scores existed),
 applied to the committed held-out synthetic scores only.
 
-    .venv/bin/python tools/refine_promotion.py [--runs ivf,igev,mc,mc+a,igev_sym] [--step 8000]
+    .venv/bin/python tools/refine_promotion.py [--runs ivf,igev,mc,mc+a,igev_sym] [--step 8000] [--test-steps 3,4]
 
 For each run it reads its start's scores (docs/results/recipe2/<run>_small/synthval_<set>_step030000.json: the
 30,000-step weights the stage started from) and the stage's (docs/results/refine_stage/<run>_small/
@@ -9,6 +9,11 @@ synthval_<set>_step<STEP>.json; ivf's stage is recipe-ablation round 8's `ref4` 
 prints the four EPE cells (plain / realistic set x k = 1 / 4), their mean and the precision cell (plain set, k = 1,
 the mean over scenes of each scene's median EPE), and the verdict: promote if the precision cell is at least
 0.03 px lower and the mean of the four cells not higher. The real scenes are never read here.
+
+With --test-steps N,M it applies the second rule of README "Recipe ablations" instead: the stage's weights run with
+`--set refine.steps=N` (scores in docs/results/refine_steps/<run>_small/synthval_<set>_stepsN.json) against the
+same weights with the 2 steps they were trained with (the stage's scores); a count replaces 2 by the same rule,
+and of several that qualify the smallest unless a larger one's precision cell is another 0.03 px lower.
 """
 from __future__ import annotations
 
@@ -43,8 +48,8 @@ def cells(files: dict[str, Path]) -> dict:
     epe, precision = {}, None
     for name, path in files.items():
         if not path.is_file():
-            raise SystemExit(f"refine_promotion: no scores at {path}: finish and score the stage first "
-                             "(tools/refine_stage.py)")
+            raise SystemExit(f"refine_promotion: no scores at {path}: write them first (tools/refine_stage.py "
+                             "for a stage; for --test-steps N the stage's `ivf eval` with --set refine.steps=N)")
         rows = {r["factor"]: r for r in json.loads(path.read_text())["summary"] if r["color"] == "gray"}
         for k in FACTORS:
             if k not in rows:
@@ -55,9 +60,24 @@ def cells(files: dict[str, Path]) -> dict:
     return {"epe": epe, "mean": sum(epe.values()) / len(epe), "precision": precision}
 
 
+def steps_file(run: str, name: str, steps: int, results: Path = RESULTS) -> Path:
+    return results / "refine_steps" / f"{run}_small" / f"synthval_{name}_steps{steps}.json"
+
+
 def promote(start: dict, stage: dict) -> bool:
     """The rule: the precision cell at least MIN_GAIN px lower and the four cells' mean not higher."""
     return stage["precision"] <= start["precision"] - MIN_GAIN and stage["mean"] <= start["mean"]
+
+
+def choose_steps(trained: dict, tried: dict[int, dict]) -> int | None:
+    """The test-time count that replaces the trained one, or None: of the counts that pass `promote` against the
+    trained count's scores, the smallest, unless a larger passing one is another MIN_GAIN px more precise."""
+    chosen = None
+    for n in sorted(tried):
+        if promote(trained, tried[n]) and (chosen is None or
+                                            tried[n]["precision"] <= tried[chosen]["precision"] - MIN_GAIN):
+            chosen = n
+    return chosen
 
 
 def line(label: str, c: dict) -> str:
@@ -70,10 +90,14 @@ def main() -> int:
     ap.add_argument("--runs", default=",".join(RUNS))
     ap.add_argument("--step", type=int, default=8000, help="the stage's last step (the end of its schedule)")
     ap.add_argument("--results", type=Path, default=RESULTS)
+    ap.add_argument("--test-steps", default="",
+                    help="comma-separated refiner step counts tried at test time (e.g. 3,4): the second rule")
     args = ap.parse_args()
     runs = [r for r in args.runs.split(",") if r]
     if any(r not in RUNS for r in runs):
         ap.error(f"--runs: choose from {', '.join(RUNS)}")
+    if args.test_steps:
+        return test_steps(runs, [int(n) for n in args.test_steps.split(",") if n], args.step, args.results)
     print("held-out synthetic EPE px, grey right view (plain / realistic set x k = 1 / 4), their mean, and the "
           "precision cell (plain k=1 mean of per-scene medians)\n")
     print("| run | weights | plain k=1 | plain k=4 | real k=1 | real k=4 | mean | precision |\n|---|---|---|---|"
@@ -88,6 +112,25 @@ def main() -> int:
     print()
     for run, ok in verdicts.items():
         print(f"{run}: {'PROMOTE' if ok else 'keep its 30,000-step weights'}")
+    return 0
+
+
+def test_steps(runs: list[str], counts: list[int], step: int, results: Path) -> int:
+    print("held-out synthetic EPE px of each stage's weights (step "
+          f"{step:,}) by the refiner's step count at test time; columns as the promotion table\n")
+    print("| run | refiner steps | plain k=1 | plain k=4 | real k=1 | real k=4 | mean | precision |\n|---|---|---|---|"
+          "---|---|---|---|")
+    verdicts = {}
+    for run in runs:
+        trained = cells({s: stage_file(run, s, step, results) for s in SETS})
+        tried = {n: cells({s: steps_file(run, s, n, results) for s in SETS}) for n in counts}
+        print(line(f"{run} | 2 (as trained)", trained))
+        for n, c in tried.items():
+            print(line(f"{run} | {n}", c))
+        verdicts[run] = choose_steps(trained, tried)
+    print()
+    for run, n in verdicts.items():
+        print(f"{run}: {f'refine.steps={n} at test time' if n else 'keeps the 2 steps it was trained with'}")
     return 0
 
 
