@@ -98,3 +98,25 @@ def test_promotion_ships_the_committed_bytes_and_fills_only_the_real_scene_secti
         ship.promote("ivf", src, dest, summary, "cmd")
     with pytest.raises(SystemExit, match="no .*igev_small.pt"):
         ship.promote("igev", src, dest, [{"model": "igev", "factor": 1.0, "epe": 1.0, "d1": 1.0}], "cmd")
+
+
+def test_promoting_a_stage_over_the_file_it_started_from_keeps_that_files_card(tmp_path):
+    src, dest = tmp_path / "milestones", tmp_path / "shipped"
+    src.mkdir(), dest.mkdir()
+    base = "# mc+a small\n\n| steps | 30000 of a 30,000-step OneCycle schedule |\n\n## Held-out synthetic\n"
+    (dest / "mca_small.md").write_text(base)
+    summary = [{"model": "mc+a", "factor": 1.0, "color": "gray", "epe": 2.0, "d1": 9.0}]
+    meta = {"data": "synthetic", "steps": 8000, "schedule_steps": 8000, "iters": 8,
+            "init": str(dest / "mca_small.pt"), "train_only": "refiner"}
+    (src / "mca_small.md").write_text(ship.card("mc+a", meta, [], [], 1_000_000))
+    (src / "mca_small.pt").write_bytes(b"stage weights")
+    ship.promote("mc+a", src, dest, summary, "cmd")
+    text = (dest / "mca_small.md").read_text()
+    head, _, kept = text.partition("## The weights this file started from (the card it replaced)")
+    assert "8000 of a 8,000-step" in head and "30000 of a 30,000-step" not in head
+    assert "## mc+a small" in kept and "### Held-out synthetic" in kept and "30000 of a 30,000-step" in kept
+    # weights not trained on top of the file they replace: its card is not carried over
+    (dest / "mca_small.md").write_text(base)
+    (src / "mca_small.md").write_text(ship.card("mc+a", {**meta, "init": None}, [], [], 1_000_000))
+    ship.promote("mc+a", src, dest, summary, "cmd")
+    assert "the card it replaced" not in (dest / "mca_small.md").read_text()

@@ -235,12 +235,24 @@ def promote(name: str, src: Path, dest: Path, summary: list[dict], eval_cmd: str
     note = (f"The weights it names in {src} are this file, byte for byte (promoted from there unchanged)."
             if moved else "")
     text = with_real_scenes(card_md.read_text(), name, summary, eval_cmd, note)
+    replaced = dest / card_md.name
+    if moved and replaced.exists() and f"`--init {portable_init(str(dest / weights.name))}`" in text:
+        text = with_base_card(text, replaced.read_text())  # a stage on top of the file it replaces
     if moved:
         with atomic_file(dest / weights.name) as f:
             f.write(weights.read_bytes())
     with atomic_file(dest / card_md.name, "w") as f:
         f.write(text)
     return dest / weights.name
+
+
+def with_base_card(text: str, base: str) -> str:
+    """`text` (the card of weights trained on top of a shipped file, e.g. a refine stage) with the card of the
+    file they replace appended, its headings one level down: the replaced card's training stays on record."""
+    lines = [("#" + ln if ln.startswith("#") else ln) for ln in base.strip().splitlines()]
+    return (text.rstrip() + "\n\n## The weights this file started from (the card it replaced)\n\n"
+            "The `--init` row above names the file this one replaced; what those weights were trained on, for "
+            "how long, and how they scored then:\n\n" + "\n".join(lines) + "\n")
 
 
 def table(name: str, summary: list[dict]) -> list[str]:
