@@ -197,12 +197,14 @@ def test_from_scratch_step_updates_batchnorm_statistics_unless_frozen(tmp_path, 
     assert not bn.weight.requires_grad or bn.weight.grad is not None  # the affine part trains either way
 
 
-def test_train_only_moves_one_module_and_refuses_a_name_the_model_lacks(tmp_path):
+@pytest.mark.parametrize("batchnorm", ["frozen", "train"])
+def test_train_only_moves_one_module_and_refuses_a_name_the_model_lacks(tmp_path, batchnorm):
     comps = toy_components()
     before = params(comps.model)
-    train(toy_config(tmp_path / "a", steps=2, train_only="update", batchnorm="frozen"), comps)
+    train(toy_config(tmp_path / "a", steps=2, train_only="update", batchnorm=batchnorm), comps)
     after = params(comps.model)
     moved = {k for k in before if not torch.equal(before[k], after[k])}
+    # whatever the BatchNorm policy, the frozen part's running statistics stay as they were
     assert moved == {"update.weight", "update.bias"}
     with pytest.raises(UserError, match="--train-only refiner"):
         train(toy_config(tmp_path / "b", steps=1, train_only="refiner"), toy_components())

@@ -390,10 +390,17 @@ def test_a_finished_run_promoted_out_of_the_milestones_continues_from_its_shippe
     milestones = tmp_path / "milestones"
     (milestones / "igev_sym").mkdir(parents=True)
     (milestones / "igev_sym" / "igev_small.pt").write_bytes(b"x")
-    (tmp_path / "mca_small.pt").write_bytes(b"x")  # promoted: shipped, its milestone file removed
+    import torch
+
+    def shipped(name: str, refiner: int) -> None:  # promoted: shipped, its milestone file removed
+        torch.save({"state_dict": {}, "config": {"refine": {"stride": refiner}}}, tmp_path / name)
+
+    shipped("mca_small.pt", 0)
+    shipped("mc_small.pt", 4)  # the shipped file is the run's refine stage, not its own weights
     monkeypatch.setattr(tr2, "SHIPPED", tmp_path)
     monkeypatch.setattr(tr2, "MILESTONES", milestones)
     assert tr2.committed("mc+a", milestones) == tmp_path / "mca_small.pt"
+    assert tr2.committed("mc", milestones) == milestones / "mc_small.pt"  # missing: restore it (restore_hint)
     assert tr2.committed("igev_sym", milestones) == milestones / "igev_sym" / "igev_small.pt"
     assert not tr2.committed("ivf", milestones).is_file()  # neither: the run starts from scratch
     other = tmp_path / "elsewhere"  # a folder the user named: only what is in it
@@ -420,21 +427,30 @@ def test_the_ablation_report_gives_each_set_and_the_precision_target(tmp_path):
     assert cells[3:] == ["6.00 / 30.0", "9.00 / 30.0", "–", "–", "1.25 / 41.0"]
 
 
-def test_the_fine_tune_variants_start_from_every_tensor_of_the_shipped_ivf_small():
+def test_the_fine_tune_variants_start_from_every_tensor_of_the_30000_step_ivf_small(tmp_path, monkeypatch):
     import recipe_ablation as ra
     import torch
 
-    from ivf.models.checkpoint import read_checkpoint
+    from ivf.models import CHECKPOINT_DIR
     from ivf.models.ivf_astereo import GRU2_COST_KEY
     from ivf.training.components import init_model
     from ivf.training.config import TrainConfig
 
-    shipped = read_checkpoint(ra.SHIPPED_IVF).state_dict
-    for name in ("ft", "ft_real", "ft_gru2corr", "ft_refine4", "ft_refine2"):
+    # the 30,000-step network is the shipped refine stage's network without its refiner (restored or not)
+    obj = torch.load(CHECKPOINT_DIR / "ivf_small.pt", map_location="cpu", weights_only=True)
+    obj["state_dict"] = {k: v for k, v in obj["state_dict"].items() if not k.startswith("refiner.")}
+    obj["config"]["refine"]["stride"] = 0
+    stand_in = tmp_path / "ivf_small.pt"
+    torch.save(obj, stand_in)
+    shipped = obj["state_dict"]
+    for name in ("ft", "ft_real", "ft_gru2corr", "ft_refine4", "ft_refine2", "ref4", "ref2"):
         args = ra.VARIANTS[name][1]
-        assert args[args.index("--init") + 1] == ra.SHIPPED_IVF and args[args.index("--lr") + 1] == "1e-4"
+        assert args[args.index("--init") + 1] == ra.IVF_30K, name
+        if not name.startswith("ft"):
+            continue
+        assert args[args.index("--lr") + 1] == "1e-4"
         settings = tuple(args[i + 1] for i, a in enumerate(args) if a == "--set")
-        config = TrainConfig(model="ivf", data="unused", steps=1, out="unused", init=ra.SHIPPED_IVF,
+        config = TrainConfig(model="ivf", data="unused", steps=1, out="unused", init=str(stand_in),
                              settings=settings)
         own = init_model(config, torch.device("cpu"), warm_start=True).state_dict()
         # a fine-tune that started partly from random weights would not be the shipped network fine-tuned
@@ -443,6 +459,10 @@ def test_the_fine_tune_variants_start_from_every_tensor_of_the_shipped_ivf_small
         same = [k for k in shipped if own[k].shape == shipped[k].shape and torch.equal(own[k], shipped[k].to(own[k]))]
         widened = name == "ft_gru2corr"
         assert set(shipped) - set(same) == ({GRU2_COST_KEY} if widened else set()), name
+    if not Path(ra.IVF_30K).is_file():  # not restored: the driver says how, before it trains anything
+        monkeypatch.setattr(sys, "argv", ["recipe_ablation", "--root", str(tmp_path), "--variants", "ft"])
+        with pytest.raises(SystemExit):
+            ra.main()
     assert "corpus:{root}/corpus_real_235x304*4" in ra.VARIANTS["ft_real"][1][-1]
 
 
@@ -459,7 +479,7 @@ def test_a_warm_start_round_reports_its_start_first_and_refuses_mixed_rounds(tmp
     cells = [[c.strip() for c in line.strip("|").split("|")] for line in table[2:]]
     assert [c[0] for c in cells] == ["start", "ft", "ft_real"]
     assert cells[0][2:] == ["0", "2.50 / 10.0", "–", "0.50 / 20.0"] and cells[1][2:] == ["0/800", "–", "–", "–"]
-    assert ra.start_of(["ft", "ft_real"]) == ra.SHIPPED_IVF and ra.start_of(["gru2_corr"]) is None
+    assert ra.start_of(["ft", "ft_real"]) == ra.IVF_30K and ra.start_of(["gru2_corr"]) is None
     with pytest.raises(ValueError, match="mix warm starts"):
         ra.start_of(["ft", "gru2_corr"])  # a fine-tune and a run from scratch are not one comparison
 
@@ -484,12 +504,13 @@ def test_the_paired_table_compares_each_fine_tune_with_its_start_scene_by_scene(
     assert [c.strip() for c in table[2].strip("|").split("|")] == ["ft", "synth48 k=1", "2 / 3", "-1.000", "-0.500",
                                                                      "-1.00"]
 
-def test_the_refine_stage_starts_every_run_from_its_finished_weights_plus_an_identity_refiner():
+def test_the_refine_stage_starts_every_run_from_its_finished_weights_plus_an_identity_refiner(capsys, monkeypatch):
     import recipe_ablation as ra
     import refine_stage as rs
     import torch
     import train_recipe2 as tr
 
+    from ivf.models import checkpoint_has_refiner
     from ivf.models.checkpoint import read_checkpoint
     from ivf.training.components import init_model
     from ivf.training.config import TrainConfig
@@ -501,7 +522,16 @@ def test_the_refine_stage_starts_every_run_from_its_finished_weights_plus_an_ide
         assert args[:len(tr.RUNS[run])] == tr.RUNS[run] and args[args.index("--lr") + 1] == "1e-3"
         assert args[args.index("--train-only") + 1] == "refiner"
         init = args[args.index("--init") + 1]
-        assert Path(init) == tr.committed(run) and Path(init).is_file(), run
+        assert Path(init) == tr.committed(run)
+        if not Path(init).is_file():  # a promoted stage's start left the tree: the driver says how to restore it
+            assert not (tr.SHIPPED / tr.milestone_file(run)).is_file() or \
+                checkpoint_has_refiner(tr.SHIPPED / tr.milestone_file(run)), run
+            monkeypatch.setattr(sys, "argv", ["refine_stage", "--root", "unused", "--runs", run])
+            with pytest.raises(SystemExit):
+                rs.main()
+            assert "git show " in capsys.readouterr().err, run
+            continue
+        assert not checkpoint_has_refiner(init), run  # never a refine stage's output as a start
         settings = tuple(args[i + 1] for i, a in enumerate(args) if a == "--set")
         assert "refine.stride=4" in settings
         config = TrainConfig(model=args[args.index("--model") + 1], data="unused", steps=1, out="unused", init=init,
@@ -521,11 +551,11 @@ def test_the_refine_stage_finishes_scores_and_ships_each_run_before_the_next(tmp
     monkeypatch.setattr(rs, "train_round_robin", lambda runs, *a, **kw: calls.append(("train", *runs)) or 0)
     monkeypatch.setattr(rs, "evaluate_milestones", lambda model, run, *a: calls.append(("score", run.name)))
     monkeypatch.setattr(rs, "ship", lambda run, *a: calls.append(("ship", run)))
-    monkeypatch.setattr(sys, "argv", ["refine_stage", "--root", str(tmp_path), "--runs", "igev,mc",
+    monkeypatch.setattr(sys, "argv", ["refine_stage", "--root", str(tmp_path), "--runs", "igev,igev_sym",
                                       "--ship", str(tmp_path / "out")])
     assert rs.main() == 0
     assert calls == [("train", "igev"), ("score", "igev_small"), ("ship", "igev"),
-                     ("train", "mc"), ("score", "mc_small"), ("ship", "mc")]
+                     ("train", "igev_sym"), ("score", "igev_sym_small"), ("ship", "igev_sym")]
 
 
 def _scores(path: Path, epe: tuple[float, float], median_k1: float) -> None:

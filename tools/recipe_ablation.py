@@ -24,7 +24,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from train_small_models import CORPUS, SYNTH, current_step, train_round_robin
+from train_small_models import CORPUS, SYNTH, current_step, restore_hint, train_round_robin
 
 # name -> (what changes against `bn_train`, the run's own options). `base` is the recipe before issue 14.
 VARIANTS: dict[str, tuple[str, list[str]]] = {
@@ -59,8 +59,11 @@ VARIANTS["gru2_corr"] = ("recipe2_lr4e-4 + GRU2 looks up the all-pairs correlati
                          RECIPE2 + ["--lr", "4e-4", "--set", "gru2_corr=true"])
 # round 4 (warm starts: short runs from scratch cannot see sub-pixel effects, round 3): the shipped 30,000-step
 # ivf_small fine-tuned over --steps at a quarter of its peak lr, on the same corpus or half from realistic scenes
-SHIPPED_IVF = str(Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / "ivf_small.pt")
-FINE_TUNE = RECIPE2 + ["--init", SHIPPED_IVF, "--lr", "1e-4"]
+# rounds 4-8 fine-tuned or refined the shipped 30,000-step ivf_small; since its refine stage was promoted the
+# shipped file has a refiner, so those rounds start from the 30,000-step file restored beside the milestones
+# (train_small_models.restore_hint says how)
+IVF_30K = str(Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / "milestones" / "ivf_small.pt")
+FINE_TUNE = RECIPE2 + ["--init", IVF_30K, "--lr", "1e-4"]
 VARIANTS["ft"] = ("the shipped 30,000-step ivf_small fine-tuned (recipe2, peak lr 1e-4)", FINE_TUNE)
 VARIANTS["ft_real"] = ("ft + half the data from realistic scenes (--style real)",
                        FINE_TUNE + ["--data", "corpus:{root}/corpus_235x304,corpus:{root}/corpus_real_235x304*4"])
@@ -76,7 +79,7 @@ VARIANTS["ft_refine2"] = ("ft + a sub-pixel refiner on the 1/2 grid (refine.stri
                           FINE_TUNE + ["--set", "refine.stride=2"])
 # round 7: round 6's refiners barely moved (median |change| 0.01 px after 800 steps at lr <= 1e-4 from a zero
 # residual conv), so the refiner alone is trained, at 10x the lr, on the shipped network it refines (frozen)
-REFINER_ONLY = RECIPE2 + ["--init", SHIPPED_IVF, "--lr", "1e-3", "--train-only", "refiner"]
+REFINER_ONLY = RECIPE2 + ["--init", IVF_30K, "--lr", "1e-3", "--train-only", "refiner"]
 VARIANTS["ref4"] = ("the shipped ivf_small frozen + a refiner on the 1/4 grid trained alone (peak lr 1e-3)",
                     REFINER_ONLY + ["--set", "refine.stride=4"])
 VARIANTS["ref2"] = ("the shipped ivf_small frozen + a refiner on the 1/2 grid trained alone (peak lr 1e-3)",
@@ -226,6 +229,8 @@ def main() -> int:
         start = start_of(names)
     except ValueError as e:
         ap.error(str(e))
+    if start is not None and not args.report and not Path(start).is_file():
+        ap.error(restore_hint(Path(start)))
     sets = {"synth48": args.root / "synthval_235x304", "synthreal48": args.root / "synthreal_235x304"}
     sets.update({k: Path(v) for k, _, v in (item.partition("=") for item in args.sets.split(",") if item)})
     if not args.report:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from recipe_ablation import REAL_SYNTH, recipe
 from train_recipe2 import RUNS, committed, milestone_file
-from train_small_models import CORPUS, RESULTS, SYNTH, evaluate_milestones, train_round_robin
+from train_small_models import CORPUS, RESULTS, SYNTH, evaluate_milestones, restore_hint, train_round_robin
 
 TOOLS = Path(__file__).resolve().parent
 # what the stage changes for every run: a refiner, trained alone on the frozen network (round 8's `ref4`,
@@ -59,9 +59,9 @@ def main() -> int:
     names = [n for n in args.runs.split(",") if n]
     if any(n not in RUNS for n in names):
         ap.error(f"--runs: choose from {', '.join(RUNS)}")
-    missing = [str(committed(n)) for n in names if not committed(n).is_file()]
+    missing = [committed(n) for n in names if not committed(n).is_file()]
     if missing:
-        ap.error(f"no committed weights to start from: {', '.join(missing)}")
+        ap.error("no committed weights to start from: " + "; ".join(restore_hint(p) for p in missing))
     corpus = args.root / "corpus_235x304"
     sets = {"plain": args.root / "synthval_235x304", "real": args.root / "synthreal_235x304"}
     gen = [sys.executable, "-m", "ivf.data.corpus", "--workers", str(args.threads), "--out"]

@@ -47,7 +47,7 @@ from train_small_models import (
     train_round_robin,
 )
 
-from ivf.models import checkpoint_stem
+from ivf.models import checkpoint_has_refiner, checkpoint_stem
 
 MILESTONE = 2000  # 15 points of the learning curve over 30,000 steps
 # the ablation's choice (README "Recipe ablations"): options every run shares, and each run's own
@@ -92,10 +92,14 @@ def milestone_file(run: str) -> str:
 def committed(run: str, folder: Path = MILESTONES) -> Path:
     """The committed weights a run without a training state continues from: its milestone file in `folder`; for
     the default folder, where a finished run's milestone was promoted (tools/ship_checkpoints.py --promote) and
-    removed, the shipped file of that name in assets/checkpoints."""
+    removed, the shipped file of that name in assets/checkpoints — unless that file has a refiner (a refine
+    stage's output is not the run's own weights: then the missing milestone path, see
+    train_small_models.restore_hint)."""
     kept = Path(folder) / milestone_file(run)
     shipped = SHIPPED / milestone_file(run)
-    return shipped if not kept.is_file() and Path(folder) == MILESTONES and shipped.is_file() else kept
+    if kept.is_file() or Path(folder) != MILESTONES or not shipped.is_file():
+        return kept
+    return kept if checkpoint_has_refiner(shipped) else shipped
 
 
 def ship_command(run: str, root: Path, dest: Path = MILESTONES) -> list[str]:

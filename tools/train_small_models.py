@@ -38,6 +38,9 @@ from ivf.training.state import has_training_state, load_training_state
 
 # the measured scores committed in the repo (the run state lives outside it and may be lost with its machine)
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+# the last commit whose assets/checkpoints held ivf's, mc's and mc+a's own 30,000-step weights (since then the
+# shipped files are their refine stages: the same network plus a trained refiner)
+WEIGHTS_30K_COMMIT = "261355a"
 
 CORPUS = ["--count", "20000", "--height", "235", "--width", "304", "--first-seed", "0"]
 STEPS = 10000
@@ -134,6 +137,16 @@ def checkpoint_step(path: Path) -> int:
     from ivf.models.checkpoint import read_checkpoint
 
     return int(read_checkpoint(path).meta.get("steps") or 0)
+
+
+def restore_hint(path: Path) -> str:
+    """How to put a run's 30,000-step weights back at `path` (e.g. assets/checkpoints/milestones/ivf_small.pt)
+    from git history, for a tool that starts from them."""
+    root = Path(__file__).resolve().parents[1]
+    where = Path(path).resolve()
+    rel = where.relative_to(root) if where.is_relative_to(root) else where
+    return (f"{path} is missing: the 30,000-step weights left the tree when their refine stage was promoted; "
+            f"restore them with `git show {WEIGHTS_30K_COMMIT}:assets/checkpoints/{where.name} > {rel}`")
 
 
 STOPPED = 3  # train_round_robin's status when it stopped at its deadline (each run saved where it stood)

@@ -34,6 +34,7 @@ from ivf.training.components import (
     batchnorm2d_names,
     build_components,
     freeze_batchnorm2d,
+    freeze_outside,
 )
 from ivf.training.config import TrainConfig
 from ivf.training.distributed import (
@@ -358,6 +359,8 @@ class Trainer:
         log = CsvLog(self.out / LOG_NAME, resume_step=self.step) if ctx.is_main else None
         self.model.train()
         freeze_batchnorm2d(self.model, self.frozen_bn)
+        if cfg.train_only:
+            freeze_outside(self.model, cfg.train_only)
         loader_iter = iter(self._loader())
         if self._rng_per_rank is not None:  # after building everything, so nothing above shifts the streams
             restore_rng(self._rng_per_rank[ctx.rank], ctx.device)
