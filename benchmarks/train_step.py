@@ -3,7 +3,7 @@ step timed in the same run as the reference ratio (the host's speed drifts: comp
 
     python benchmarks/train_step.py [--batch 4] [--crop 192 256] [--iters 8] [--precision auto|bf16|fp32] [--rounds 3]
         [--depthwise fp32|bf16|both] [--batchnorm frozen|train|auto] [--compile off|on|both]
-        [--layout contiguous|channels_last|both] [--convex fused|autograd|both]
+        [--layout contiguous|channels_last|both]
         [--models ivf:small,ivf:small:corr.backbone=convnext_atto,igev:small,mc:small,igev:full]
 
 A model spec is NAME:SIZE[:SETTING[;SETTING]] with `--set`-style settings (ivf.models.settings).
@@ -16,40 +16,21 @@ of minor page faults of a timed step (fresh pages the kernel had to map and zero
 from __future__ import annotations
 
 import argparse
-import contextlib
 import resource
 import statistics
-import sys
 import time
 
 import torch
 
 from ivf.losses import model_loss
 from ivf.models import load
-from ivf.nn import upsampling
 from ivf.nn.blocks import CPUDepthwiseConv2d
 from ivf.training.components import batchnorm2d_names, freeze_batchnorm2d
 
 
-@contextlib.contextmanager
-def autograd_convex_upsample(enabled: bool):
-    """While enabled, every ivf module that imported `convex_upsample` calls `convex_upsample_autograd` instead."""
-    fused, patched = upsampling.convex_upsample, []
-    if enabled:
-        for mod in list(sys.modules.values()):
-            if (mod.__name__ or "").startswith("ivf.") and getattr(mod, "convex_upsample", None) is fused:
-                mod.convex_upsample = upsampling.convex_upsample_autograd
-                patched.append(mod)
-    try:
-        yield
-    finally:
-        for mod in patched:
-            mod.convex_upsample = fused
-
-
 def make_step(name: str, size: str, batch: int, crop: tuple[int, int], iters: int, precision: str,
               settings: tuple[str, ...] = (), depthwise_fp32: bool = True, batchnorm: str = "frozen",
-              compiled: bool = False, channels_last: bool = False, autograd_convex: bool = False):
+              compiled: bool = False, channels_last: bool = False):
     model = load(name, size=size, random_weights=True, settings=settings)
     layout = torch.channels_last if channels_last else torch.contiguous_format
     for p in model.parameters():  # the 4-D weights (and so the 2-D convolutions' outputs) in NHWC
@@ -73,8 +54,7 @@ def make_step(name: str, size: str, batch: int, crop: tuple[int, int], iters: in
     def step() -> float:
         t = time.perf_counter()
         opt.zero_grad(set_to_none=True)
-        with (autograd_convex_upsample(autograd_convex),
-              torch.autocast("cpu", dtype=dtype, enabled=dtype is not None)):
+        with torch.autocast("cpu", dtype=dtype, enabled=dtype is not None):
             pred = net(left, right, iters=iters, left_degraded=left)
             loss, _ = model_loss(name, pred, gt)
         loss.backward()
@@ -112,9 +92,6 @@ def main() -> None:
     ap.add_argument("--layout", default="contiguous", choices=["contiguous", "channels_last", "both"],
                     help="memory format of the weights and input views: contiguous NCHW (as `ivf train`), "
                          "channels_last (NHWC), or both side by side")
-    ap.add_argument("--convex", default="fused", choices=["fused", "autograd", "both"],
-                    help="convex upsampling with its backward written out (fused, the library's) or left to "
-                         "autograd (ivf.nn.upsampling.convex_upsample_autograd), or both side by side")
     ap.add_argument("--malloc", default="keep", choices=["keep", "system"],
                     help="keep (default, as `ivf train`): glibc's malloc keeps freed blocks for reuse "
                          "(ivf.training.process.keep_freed_memory); system: glibc's defaults. Process-wide: "
@@ -143,19 +120,17 @@ def main() -> None:
     modes = {"fp32": [True], "bf16": [False], "both": [True, False]}[args.depthwise]
     compiles = {"off": [False], "on": [True], "both": [False, True]}[args.compile]
     layouts = {"contiguous": [False], "channels_last": [True], "both": [False, True]}[args.layout]
-    convexes = {"fused": [False], "autograd": [True], "both": [True, False]}[args.convex]
     for name, size, extra in specs:
         settings = tuple(x for x in extra.split(";") if x)
         for fp32 in modes:
-            for compiled, nhwc, auto in [(c, n, a) for c in compiles for n in layouts for a in convexes]:
+            for compiled, nhwc in [(c, n) for c in compiles for n in layouts]:
                 model, step, forward = make_step(name, size, args.batch, tuple(args.crop), args.iters, args.precision,
                                                  settings, depthwise_fp32=fp32, batchnorm=args.batchnorm,
-                                                 compiled=compiled, channels_last=nhwc, autograd_convex=auto)
+                                                 compiled=compiled, channels_last=nhwc)
                 label = size + (":" + extra if extra else "") + ("" if len(modes) == 1 else
                                                                  f" dw {'fp32' if fp32 else 'bf16'}")
                 label += " compiled" if compiled else ""
                 label += " channels_last" if nhwc else ""
-                label += " convex autograd" if auto else ""
                 warm = step()  # warm-up (and the compile)
                 if compiled:
                     print(f"{name}:{label}: first step (compile included) {warm:.0f} s", flush=True)

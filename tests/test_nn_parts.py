@@ -3,7 +3,7 @@ import torch
 import torch.nn.functional as F
 
 from ivf.nn.lookup import GeometryLookup, PeakLookup, pool_levels, sample_along
-from ivf.nn.upsampling import context_upsample, convex_upsample, convex_upsample_autograd, soft_argmin
+from ivf.nn.upsampling import context_upsample, convex_upsample, soft_argmin
 from ivf.nn.volumes import all_pairs_correlation, correlation_volume, groupwise_correlation_volume
 from ivf.padding import InputPadder
 
@@ -130,27 +130,6 @@ def test_convex_upsample_equals_raft_formulation():
     nb = F.unfold(f * disp, 3, padding=1).view(2, 1, 9, 1, 1, 3, 5)
     ref = (m * nb).sum(2).permute(0, 1, 4, 2, 5, 3).reshape(2, 1, 3 * f, 5 * f)
     assert torch.allclose(convex_upsample(disp, mask, f), ref, atol=1e-5)
-
-
-def test_convex_upsample_backward_is_autograds():
-    g = torch.Generator().manual_seed(4)
-    disp = torch.randn(2, 1, 3, 4, generator=g, dtype=torch.double, requires_grad=True)
-    mask = torch.randn(2, 9 * 4, 3, 4, generator=g, dtype=torch.double, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda d, m: convex_upsample(d, m, 2), (disp, mask))
-    # bf16 mask (the models' heads under autocast): the same output and gradients as autograd's, in their dtypes
-    d32 = torch.rand(2, 1, 3, 4, generator=g) * 8
-    m16 = torch.randn(2, 9 * 16, 3, 4, generator=g).bfloat16()
-    target = torch.randn(2, 1, 12, 16, generator=g)
-    grads = []
-    for fn in (convex_upsample, convex_upsample_autograd):
-        d, m = d32.clone().requires_grad_(), m16.clone().requires_grad_()
-        out = fn(d, m, 4)
-        (out - target).abs().sum().backward()
-        grads.append((out, d.grad, m.grad))
-    (o1, gd1, gm1), (o2, gd2, gm2) = grads
-    assert o1.dtype == torch.float32 and gd1.dtype == torch.float32 and gm1.dtype == torch.bfloat16
-    assert torch.allclose(o1, o2) and torch.allclose(gd1, gd2, atol=1e-5)
-    assert torch.allclose(gm1.float(), gm2.float(), rtol=1e-2, atol=1e-2)
 
 
 def test_depthwise_convolutions_run_fp32_under_cpu_autocast_with_the_same_weights():
