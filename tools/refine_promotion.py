@@ -80,6 +80,12 @@ def choose_steps(trained: dict, tried: dict[int, dict]) -> int | None:
     return chosen
 
 
+def header(second: str) -> str:
+    """The markdown head of a table of `line` rows whose second column is `second`."""
+    return (f"| run | {second} | plain k=1 | plain k=4 | real k=1 | real k=4 | mean | precision |\n"
+            "|---|---|---|---|---|---|---|---|")
+
+
 def line(label: str, c: dict) -> str:
     four = " | ".join(f"{c['epe'][(s, k)]:.3f}" for s in SETS for k in FACTORS)
     return f"| {label} | {four} | {c['mean']:.3f} | {c['precision']:.3f} |"
@@ -97,11 +103,10 @@ def main() -> int:
     if any(r not in RUNS for r in runs):
         ap.error(f"--runs: choose from {', '.join(RUNS)}")
     if args.test_steps:
-        return test_steps(runs, [int(n) for n in args.test_steps.split(",") if n], args.step, args.results)
+        return steps_table(runs, [int(n) for n in args.test_steps.split(",") if n], args.step, args.results)
     print("held-out synthetic EPE px, grey right view (plain / realistic set x k = 1 / 4), their mean, and the "
           "precision cell (plain k=1 mean of per-scene medians)\n")
-    print("| run | weights | plain k=1 | plain k=4 | real k=1 | real k=4 | mean | precision |\n|---|---|---|---|"
-          "---|---|---|---|")
+    print(header("weights"))
     verdicts = {}
     for run in runs:
         start = cells({s: start_file(run, s, args.results) for s in SETS})
@@ -115,11 +120,10 @@ def main() -> int:
     return 0
 
 
-def test_steps(runs: list[str], counts: list[int], step: int, results: Path) -> int:
+def steps_table(runs: list[str], counts: list[int], step: int, results: Path) -> int:
     print("held-out synthetic EPE px of each stage's weights (step "
           f"{step:,}) by the refiner's step count at test time; columns as the promotion table\n")
-    print("| run | refiner steps | plain k=1 | plain k=4 | real k=1 | real k=4 | mean | precision |\n|---|---|---|---|"
-          "---|---|---|---|")
+    print(header("refiner steps"))
     verdicts = {}
     for run in runs:
         trained = cells({s: stage_file(run, s, step, results) for s in SETS})
