@@ -102,7 +102,8 @@ def test_promotion_ships_the_committed_bytes_and_fills_only_the_real_scene_secti
 
 def test_promoting_a_stage_over_the_file_it_started_from_keeps_that_files_card(tmp_path):
     src, dest = tmp_path / "milestones", tmp_path / "shipped"
-    src.mkdir(), dest.mkdir()
+    src.mkdir()
+    dest.mkdir()
     base = "# mc+a small\n\n| steps | 30000 of a 30,000-step OneCycle schedule |\n\n## Held-out synthetic\n"
     (dest / "mca_small.md").write_text(base)
     summary = [{"model": "mc+a", "factor": 1.0, "color": "gray", "epe": 2.0, "d1": 9.0}]

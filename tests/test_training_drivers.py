@@ -427,7 +427,7 @@ def test_the_ablation_report_gives_each_set_and_the_precision_target(tmp_path):
     assert cells[3:] == ["6.00 / 30.0", "9.00 / 30.0", "–", "–", "1.25 / 41.0"]
 
 
-def test_the_fine_tune_variants_start_from_every_tensor_of_the_30000_step_ivf_small(tmp_path, monkeypatch):
+def test_the_fine_tune_variants_start_from_every_tensor_of_the_30000_step_ivf_small(tmp_path, capsys, monkeypatch):
     import recipe_ablation as ra
     import torch
 
@@ -463,6 +463,7 @@ def test_the_fine_tune_variants_start_from_every_tensor_of_the_30000_step_ivf_sm
         monkeypatch.setattr(sys, "argv", ["recipe_ablation", "--root", str(tmp_path), "--variants", "ft"])
         with pytest.raises(SystemExit):
             ra.main()
+        assert "git show " in capsys.readouterr().err
     assert "corpus:{root}/corpus_real_235x304*4" in ra.VARIANTS["ft_real"][1][-1]
 
 

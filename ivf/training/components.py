@@ -107,16 +107,6 @@ def freeze_batchnorm2d(model: nn.Module, names: list[str] | None = None) -> None
             module.eval()
 
 
-def freeze_outside(model: nn.Module, module: str) -> None:
-    """`--train-only MODULE`: every BatchNorm layer outside `module` in eval mode, so the frozen network stays
-    frozen — its running statistics too (a train-mode forward would move them; BatchNorm3d is not covered by
-    the --batchnorm policy). The model itself stays in train mode (its forward returns what the losses need)."""
-    prefix = module.rstrip(".") + "."
-    for name, m in model.named_modules():
-        if isinstance(m, nn.modules.batchnorm._BatchNorm) and not name.startswith(prefix):
-            m.eval()
-
-
 class TrainStep(nn.Module):
     """Forward + loss under autocast, as one module so DDP sees a plain (loss, epe) output.
 

@@ -34,7 +34,6 @@ from ivf.training.components import (
     batchnorm2d_names,
     build_components,
     freeze_batchnorm2d,
-    freeze_outside,
 )
 from ivf.training.config import TrainConfig
 from ivf.training.distributed import (
@@ -97,15 +96,30 @@ def _copy_atomic(src: Path, dst: Path) -> None:
         shutil.copyfile(src, tmp)
 
 
+def _under(module: str) -> str:
+    """The name prefix of everything inside `module` (a name of model.named_modules())."""
+    return module.rstrip(".") + "."
+
+
 def restrict_training(model: nn.Module, module: str) -> None:
     """Only the parameters of `module` (a name of model.named_modules()) keep requires_grad; UserError if none."""
-    prefix = module.rstrip(".") + "."
+    prefix = _under(module)
     names = [n for n, _ in model.named_parameters() if n.startswith(prefix)]
     if not names:
         raise UserError(f"--train-only {module}: the {getattr(model, 'name', 'model')} model has no parameters "
                         "under that name (e.g. refiner, with --set refine.stride=4)")
     for name, p in model.named_parameters():
         p.requires_grad_(name.startswith(prefix))
+
+
+def freeze_outside(model: nn.Module, module: str) -> None:
+    """With `restrict_training`: every BatchNorm layer outside `module` in eval mode, so the frozen network stays
+    frozen — its running statistics too (a train-mode forward would move them; BatchNorm3d is not covered by
+    the --batchnorm policy). The model itself stays in train mode (its forward returns what the losses need)."""
+    prefix = _under(module)
+    for name, m in model.named_modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm) and not name.startswith(prefix):
+            m.eval()
 
 
 class Trainer:
