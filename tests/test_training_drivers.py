@@ -608,3 +608,24 @@ def test_refine_promotion_test_steps_keeps_the_trained_count_unless_the_rule_say
     assert rp.main() == 0
     out = capsys.readouterr().out
     assert "| igev | 3 | 2.500 | 2.600 |" in out and "igev: refine.steps=3 at test time" in out
+
+
+def test_per_scene_counts_the_scenes_where_a_is_lower_and_checkpoint_diff_names_the_changed_tensors(tmp_path,
+                                                                                                   capsys):
+    import json
+
+    import checkpoint_diff as cd
+    import per_scene as ps
+    import torch
+
+    rows = [{"model": m, "scene": s, "factor": 1.0, "color": "gray", "epe": e}
+            for m, vals in (("ivf", (1.0, 3.0, 2.0)), ("sgbm", (2.0, 2.0, 2.5))) for s, e in zip("abc", vals)]
+    path = tmp_path / "eval.json"
+    path.write_text(json.dumps({"results": rows, "summary": []}))
+    a, b = ps.per_scene(f"{path}:ivf", "epe"), ps.per_scene(f"{path}:sgbm", "epe")
+    assert ps.compare(a, b, 1.0) == (2, 3, -0.5)  # lower in a and c; differences -1, +1, -0.5
+    with pytest.raises(SystemExit, match="no grey rows of mc"):
+        ps.per_scene(f"{path}:mc", "epe")
+    x = {"net.w": torch.ones(2), "net.bn.running_mean": torch.zeros(2), "refiner.w": torch.ones(1)}
+    y = {"net.w": torch.ones(2), "net.bn.running_mean": torch.tensor([0.0, 0.25]), "extra": torch.ones(1)}
+    assert cd.differences(x, y, ("refiner.",)) == ([], ["extra"], {"net.bn.running_mean": 0.25})
