@@ -60,7 +60,8 @@ class Prediction:
       last one being `disparity`; every step in training mode, the last one in eval mode.
     trace: per-iteration records when forward(..., trace=True), else None.
     volumes: when traced, 1/s-resolution log-probabilities {"cor": B,D,h,w, "cat": B,D,h,w} for cost_at.
-    volume_scale: pixels of the full-resolution image per volume level and per volume pixel (4 or 8).
+    volume_scale: pixels of the full-resolution image per volume level and per volume pixel (4 or 8; the stride
+      over config `input_scale` when the model ran on a resized pair).
     volume_origin: padding offset (full-res px) of the image inside the volumes' padded grid.
     confidence: B,1,H,W in [0, 1] — how far the estimate can be trusted (ivf.nn.confidence: the matching
       distribution's mass within one level of the estimate for the networks, left-right consistency for
@@ -74,8 +75,8 @@ class Prediction:
     disp_refine_seq: list[torch.Tensor] = field(default_factory=list)
     trace: list[IterationRecord] | None = None
     volumes: dict[str, torch.Tensor] | None = None
-    volume_scale: int = 4
-    volume_origin: tuple[int, int] = (0, 0)  # (x, y) of the image's pixel 0 inside the padded volume grid
+    volume_scale: float = 4
+    volume_origin: tuple[float, float] = (0, 0)  # (x, y) of the image's pixel 0 inside the padded volume grid
     confidence: torch.Tensor | None = None
 
     def cost_at(self, x: int, y: int, batch: int = 0) -> dict[str, CostCurve]:
@@ -93,13 +94,13 @@ class Prediction:
                 for name, logp in self.volumes.items()}
 
 
-def volume_cell(x: int, y: int, scale: int, origin: tuple[int, int], hw: tuple[int, int]) -> tuple[int, int]:
+def volume_cell(x: int, y: int, scale: float, origin: tuple[float, float], hw: tuple[int, int]) -> tuple[int, int]:
     """Full-resolution pixel (x, y) -> (column, row) of its cell in a padded 1/scale volume grid of size hw."""
     ox, oy = origin
     return min(int((x + ox) // scale), hw[1] - 1), min(int((y + oy) // scale), hw[0] - 1)
 
 
-def curve_at(logits: torch.Tensor, x: int, y: int, scale: int, origin: tuple[int, int] = (0, 0),
+def curve_at(logits: torch.Tensor, x: int, y: int, scale: float, origin: tuple[float, float] = (0, 0),
              batch: int = 0) -> CostCurve:
     """The distribution of a B,D,h,w volume (logits or log-probabilities) at full-resolution pixel (x, y).
 

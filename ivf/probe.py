@@ -48,7 +48,8 @@ def case_volumes(model: Any, left: np.ndarray, right_given: np.ndarray, left_deg
     return out
 
 
-def pixel_dd(case: torch.Tensor, ideal: torch.Tensor, x: int, y: int, scale: int, origin: tuple[int, int]) -> float:
+def pixel_dd(case: torch.Tensor, ideal: torch.Tensor, x: int, y: int, scale: float, origin: tuple[float, float]
+             ) -> float:
     """KL(softmax(case) ‖ softmax(ideal)) of two 1,D,h,w volumes at full-resolution pixel (x, y), in nats."""
     xs, ys = volume_cell(x, y, scale, origin, tuple(ideal.shape[-2:]))
     return float(distribution_distortion(case[:, :, ys:ys + 1, xs:xs + 1], ideal[:, :, ys:ys + 1, xs:xs + 1])[0, 0, 0])

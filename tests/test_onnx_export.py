@@ -39,3 +39,6 @@ def test_export_refuses_sgbm_and_too_small_sizes(tmp_path):
         export_onnx(ivf.models.load("sgbm"), tmp_path / "s.onnx", 64, 96, iters=1)
     with pytest.raises(UserError, match="at least"):
         export_onnx(ivf.models.load("igev", random_weights=True), tmp_path / "i.onnx", 16, 96, iters=1)
+    with pytest.raises(UserError, match="leave input_scale at 1"):
+        export_onnx(ivf.models.load("igev", size="small", random_weights=True, settings=["input_scale=0.5"]),
+                    tmp_path / "h.onnx", 64, 96, iters=1)

@@ -72,6 +72,11 @@ def export_onnx(model: nn.Module, out: str | Path, height: int, width: int, iter
     or a model without an ONNX graph (SGBM)."""
     if getattr(model, "name", "") == "sgbm":
         raise UserError("sgbm is OpenCV code, not a network: there is no ONNX graph to export")
+    scale = getattr(getattr(model, "config", None), "input_scale", 1)
+    if scale != 1:
+        raise UserError(f"the graph is exported at the size it runs at: leave input_scale at 1 (got {scale:g}) and "
+                        f"give --height/--width of the resized pair instead (e.g. {round(height * scale)}x"
+                        f"{round(width * scale)})")
     divisor = getattr(getattr(model, "config", None), "pad_divisor", 32)
     if height < divisor or width < divisor:
         raise UserError(f"--height/--width must be at least {divisor} px for this network, got {height}x{width}")

@@ -11,6 +11,7 @@ import torch.nn as nn
 
 from ivf.errors import UserError
 from ivf.models.branches import normalize
+from ivf.models.input_scale import resize_view, run_at_scale
 from ivf.nn.confidence import with_texture
 from ivf.nn.refine import DisparityRefiner
 from ivf.padding import InputPadder
@@ -85,8 +86,9 @@ class StereoNetwork(nn.Module):
         return self.config.valid_iters
 
     @property
-    def volume_scale(self) -> int:
-        return self.config.stride
+    def volume_scale(self) -> float:
+        """Pixels of the pair per volume level and per volume pixel: the stride, over the input scale."""
+        return self.config.stride / self.config.input_scale
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         self.weights_source = "state dict"  # weights given by the caller: no random-weights warning
@@ -126,7 +128,10 @@ class StereoNetwork(nn.Module):
     def forward(self, left: torch.Tensor, right: torch.Tensor, *, iters: int | None = None, trace: bool = False,
                 left_degraded: torch.Tensor | None = None,
                 on_iteration: Callable[[IterationRecord], None] | None = None) -> Prediction:
-        """left: B,3,H,W float 0..255; right: B,3,h,w as given (smaller/grey allowed) -> Prediction at H,W."""
+        """left: B,3,H,W float 0..255; right: B,3,h,w as given (smaller/grey allowed) -> Prediction at H,W.
+
+        With config `input_scale` s != 1 the network runs on both views resized by s and answers at H,W in the
+        pair's pixels (ivf.models.input_scale)."""
         iters = self.default_iters if iters is None else int(iters)
         if iters < 1:
             raise UserError("iters must be >= 1")
@@ -134,6 +139,17 @@ class StereoNetwork(nn.Module):
             self._warned_random = True
             warnings.warn(f"{self.name} runs with random weights: its disparity is meaningless "
                           "(load a checkpoint, or the shipped weights with ivf.models.load)", stacklevel=2)
+        scale = self.config.input_scale
+        if scale == 1:
+            return self._predict(left, right, iters=iters, trace=trace, left_degraded=left_degraded,
+                                 on_iteration=on_iteration)
+        return run_at_scale(self._predict, scale, left, right, left_degraded=left_degraded,
+                            on_iteration=on_iteration, iters=iters, trace=trace)
+
+    def _predict(self, left: torch.Tensor, right: torch.Tensor, *, iters: int, trace: bool,
+                 left_degraded: torch.Tensor | None,
+                 on_iteration: Callable[[IterationRecord], None] | None) -> Prediction:
+        """forward at the views' own size."""
         l, r, ld, padder = self._prepare(left, right, left_degraded)
         rec = Recorder(padder, self.config.stride, trace, on_iteration)
         with self._autocast(l.device):
@@ -164,7 +180,12 @@ class StereoNetwork(nn.Module):
     @torch.no_grad()
     def cost_volumes(self, left: torch.Tensor, right: torch.Tensor,
                      left_degraded: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """Raw matching-cost logits {"cor"/"cat": B,D,h,w} on the padded 1/stride grid (no GRU iterations)."""
+        """Raw matching-cost logits {"cor"/"cat": B,D,h,w} on the padded 1/stride grid (no GRU iterations); with
+        config `input_scale` s, the grid of the views resized by s, as forward builds it (levels of volume_scale px)."""
+        scale = self.config.input_scale
+        if scale != 1:
+            left, right = resize_view(left, scale), resize_view(right, scale, min_side=1)
+            left_degraded = None if left_degraded is None else resize_view(left_degraded, scale)
         l, r, ld, _ = self._prepare(left, right, left_degraded)
         with self._autocast(l.device):
             vols = self._volumes(l, r, ld)

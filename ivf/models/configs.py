@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields
 
 from ivf.errors import UserError
+from ivf.models.input_scale import check_input_scale
 
 
 @dataclass(frozen=True)
@@ -81,8 +82,10 @@ class NetworkConfig:
     train_iters: int = 22
     valid_iters: int = 32
     refine: RefineConfig = field(default_factory=RefineConfig)
+    input_scale: float = 1.0  # test time: run on the pair resized by this factor (ivf.models.input_scale)
 
     def __post_init__(self):
+        check_input_scale(self.input_scale)
         if self.downsample not in (2, 3):
             raise UserError("downsample must be 2 (1/4) or 3 (1/8)")
         if not 1 <= len(self.hidden) <= 3:

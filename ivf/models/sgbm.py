@@ -17,6 +17,7 @@ from torch import nn
 
 from ivf.degradation import align_tensor
 from ivf.errors import UserError
+from ivf.models.input_scale import check_input_scale, run_at_scale
 from ivf.prediction import IterationRecord, Prediction
 
 MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "sgbm_3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
@@ -51,8 +52,10 @@ class SGBMConfig:
     pre_filter_cap: int = 63
     mode: str = "sgbm_3way"
     fill_invalid: bool = True
+    input_scale: float = 1.0  # run on the pair resized by this factor (ivf.models.input_scale)
 
     def __post_init__(self) -> None:
+        check_input_scale(self.input_scale)
         if self.num_disparities is not None and (self.num_disparities <= 0 or self.num_disparities % 16):
             raise UserError(f"num_disparities must be a positive multiple of 16, got {self.num_disparities}")
         if self.max_disparity < 16:
@@ -95,6 +98,13 @@ class SGBMModel(nn.Module):
             raise UserError(f"left must be B,3,H,W, got {tuple(left.shape)}")
         if right.ndim != 4 or right.shape[1] not in (1, 3) or right.shape[0] != left.shape[0]:
             raise UserError(f"right must be B,3,h,w with the left's batch size, got {tuple(right.shape)}")
+        if self.config.input_scale != 1:  # at the resized pair; the automatic range follows its width
+            return run_at_scale(self._match, self.config.input_scale, left, right, trace=trace)
+        return self._match(left, right, trace=trace)
+
+    def _match(self, left: torch.Tensor, right: torch.Tensor, *, trace: bool, left_degraded=None,
+               on_iteration=None) -> Prediction:
+        """forward at the views' own size."""
         _, _, h, w = left.shape
         right_up = align_tensor(right.float().expand(-1, 3, -1, -1), (h, w))  # B,3,H,W
         num_disparities = self.config.disparities_for(w)
