@@ -36,6 +36,7 @@ class Request:
     models: tuple = ("sgbm", "ivf")
     iters: int = 8
     phase2: int | None = 4
+    input_scale: float = 1.0
     probe_text: str = ""
     cases: bool = True
     sweep_factors: str = "1:8:1"
@@ -53,6 +54,7 @@ class Request:
                            noise_sigma=float(self.noise or 0), jpeg_quality=int(self.jpeg) if self.jpeg else None)
         return RunSettings(models=tuple(self.models or ()), degradation=spec, iters=int(self.iters),
                            phase2_start=int(self.phase2) if self.phase2 else None,
+                           input_scale=float(self.input_scale or 1.0),
                            probe=parse_probe(self.probe_text) if probe else None, probe_cases=bool(self.cases))
 
 

@@ -52,6 +52,7 @@ class Page:
     models: object
     iters: object
     phase2: object
+    input_scale: object
     probe_text: object
     cases: object
     run_btn: object
@@ -109,6 +110,9 @@ def _inputs_column(samples: list[Sample], first: Sample | None) -> dict:
         c["iters"] = gr.Slider(1, MAX_ITERS, value=DEFAULT_ITERS, step=1, label="iterations")
         c["phase2"] = gr.Slider(1, MAX_ITERS + 1, value=DEFAULT_PHASE2, step=1, label="IVF phase-2 start",
                                 info="first iteration whose GRU1 cost feeds GRU2; above the iterations = never")
+        c["input_scale"] = gr.Slider(0.5, 2, value=1, step=0.25, label="input scale",
+                                     info="run every model on the pair resized by this factor (answers in the "
+                                          "pair's pixels)")
     with gr.Row():
         c["probe_text"] = gr.Textbox("", label="probe pixel x, y (or click the left image)", scale=2)
         c["cases"] = gr.Checkbox(True, label="cost cases (ideal / asym / degraded)", scale=1)

@@ -132,7 +132,7 @@ def model_steps(session: Session, pair: Pair, prep: Prepared, settings: RunSetti
             yield "replay", (rec, hit.iteration_epe[i] if i < len(hit.iteration_epe) else None)
         yield "result", (hit, True)
         return
-    model, label = session.model(name, phase2_start=settings.phase2_start)
+    model, label = session.model(name, phase2_start=settings.phase2_start, input_scale=settings.input_scale)
     dev = session.device
     ld_t = image_tensor(prep.left_degraded, dev) if name in NETWORKS else None
     session.forward_calls += 1
@@ -179,7 +179,7 @@ def add_case_volumes(session: Session, pair: Pair, prep: Prepared, settings: Run
 
     if res.case_volumes or res.model not in NETWORKS:
         return None
-    model, _ = session.model(res.model, phase2_start=settings.phase2_start)
+    model, _ = session.model(res.model, phase2_start=settings.phase2_start, input_scale=settings.input_scale)
     t = time.perf_counter()
     try:
         res.case_volumes = _FORWARD.submit(case_volumes, model, pair.left, prep.right_given, prep.left_degraded,

@@ -21,7 +21,8 @@ RUN_FIELDS = ("status", "outputs", "metrics", "files", "probe_md", "probe_plot",
 PROBE_FIELDS = ("probe_text", "probe_md", "probe_plot", "left_img")
 SWEEP_FIELDS = ("sweep_status", "sweep_plot", "sweep_table", "sweep_file")
 PAIR_FIELDS = ("source", "sample_name", "left_f", "right_f", "gt_f", "calib_f")
-KNOB_FIELDS = ("factor", "color", "blur", "noise", "jpeg", "models", "iters", "phase2", "probe_text", "cases")
+KNOB_FIELDS = ("factor", "color", "blur", "noise", "jpeg", "models", "iters", "phase2", "input_scale", "probe_text",
+               "cases")
 
 
 @dataclass

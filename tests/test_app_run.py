@@ -182,6 +182,30 @@ def test_results_are_cached_per_pair_degradation_model_iters(session):
     assert session.forward_calls == calls + 3  # a new degradation: both again
 
 
+def test_the_input_scale_reaches_every_model_and_keys_the_cache(tmp_path, monkeypatch):
+    monkeypatch.setattr(app_run, "STREAM_EVERY_S", 0.0)
+    built = []
+
+    def scaled_factory(name, checkpoint=None, device="cpu", size="small", precision="fp32", **overrides):
+        built.append((name, overrides.get("input_scale")))
+        if name == "sgbm":
+            from ivf.models.sgbm import build_sgbm
+
+            return build_sgbm(**overrides)
+        return FakeNet(name, **overrides)
+
+    session = Session(tmp_path / "runs", model_factory=scaled_factory)
+    pair = tiny_pair()
+    plain = list(app_run.run_stream(session, pair, settings(factor=1.0, color="rgb")))[-1]
+    calls = session.forward_calls
+    scaled = list(app_run.run_stream(session, pair, settings(factor=1.0, color="rgb", input_scale=1.5)))[-1]
+    assert session.forward_calls == calls + 2  # both models anew: the scale is part of the cache key
+    assert ("sgbm", 1.5) in built and ("ivf", 1.5) in built and ("sgbm", None) in built
+    sgbm = [r for r in scaled.metrics if r["model"] == "sgbm"][0]
+    assert sgbm["EPE"] < 1.0  # the 4 px shift, answered in the pair's pixels (not 6 px of the resized one)
+    assert [r["model"] for r in plain.metrics] == [r["model"] for r in scaled.metrics]
+
+
 def test_the_same_run_again_is_shown_again_at_once(session):
     session.viser = RecordingViser()
     pair = tiny_pair()
