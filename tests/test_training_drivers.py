@@ -629,3 +629,32 @@ def test_per_scene_counts_the_scenes_where_a_is_lower_and_checkpoint_diff_names_
     x = {"net.w": torch.ones(2), "net.bn.running_mean": torch.zeros(2), "refiner.w": torch.ones(1)}
     y = {"net.w": torch.ones(2), "net.bn.running_mean": torch.tensor([0.0, 0.25]), "extra": torch.ones(1)}
     assert cd.differences(x, y, ("refiner.",)) == ([], ["extra"], {"net.bn.running_mean": 0.25})
+
+
+def test_test_scale_keeps_one_unless_a_scale_gains_enough_without_more_bad2(tmp_path, capsys):
+    import json
+
+    import test_scale as ts
+
+    def c(epe, bad2):
+        return {"epe": epe, "bad2": bad2, "median": 0.5}
+
+    assert ts.verdict({1.0: c(2.0, 10.0), 1.25: c(1.9, 9.0), 0.5: c(1.96, 8.0)})[0] == 1.25  # the lowest EPE
+    assert ts.verdict({1.0: c(2.0, 10.0), 1.25: c(1.97, 9.0)})[0] == 1.0   # 0.03 px: too little
+    assert ts.verdict({1.0: c(2.0, 10.0), 0.75: c(1.8, 10.5)})[0] == 1.0   # lower EPE, more bad-2
+    assert ts.verdict({1.0: c(1.8, 10.0), 0.75: c(2.0, 9.0)})[0] == 1.0
+    with pytest.raises(SystemExit, match="input_scale 1"):
+        ts.verdict({0.75: c(2.0, 9.0)})
+
+    def write(name, scale, epe_ivf):
+        rows = [{"model": m, "factor": f, "color": "gray", "epe": e + f / 10, "bad2": 10.0, "median": 0.5}
+                for m, e in (("ivf", epe_ivf), ("sgbm", 5.0)) for f in (1.0, 2.0)]
+        ts.score_file(name, scale, tmp_path).write_text(json.dumps({"results": [], "summary": rows}))
+
+    for name in ts.SETS:
+        write(name, 1.0, 2.0)
+        write(name, 0.75, 1.8)
+    assert ts.main(["--report", "--results", str(tmp_path), "--models", "ivf,sgbm", "--scales", "1,0.75"]) == 0
+    out = capsys.readouterr().out
+    assert "| ivf | 1.950 / 10.00 / 0.500 | 2.150 / 10.00 / 0.500 | s = 0.75" in out
+    assert "| sgbm |" in out and "| sgbm | 5.150 / 10.00 / 0.500 | 5.150 / 10.00 / 0.500 | s = 1 " in out
