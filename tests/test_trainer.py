@@ -525,3 +525,26 @@ def test_keep_freed_memory_sets_glibc_malloc_or_says_it_cannot():
     block = torch.empty(8 << 20, dtype=torch.uint8)  # 8 MB, under the raised mmap threshold: still allocatable
     block.fill_(1)
     assert int(block[-1]) == 1
+
+
+def test_init_onto_another_grid_copies_by_name_and_shape_and_the_same_grid_stays_strict(tmp_path):
+    from ivf.models import load
+    from ivf.models.checkpoint import save_checkpoint
+    from ivf.training.components import init_model, reshaped
+
+    torch.manual_seed(0)
+    src = load("igev", size="small", random_weights=True)  # the 1/8 grid of the small models
+    path = tmp_path / "igev8.pt"
+    save_checkpoint(path, src)
+    same = toy_config(tmp_path, model="igev", size="small", init=str(path))
+    finer = toy_config(tmp_path, model="igev", size="small", init=str(path),
+                       settings=("downsample=2", "concat.backbone_scale=1"))
+    assert not reshaped(same, str(path)) and reshaped(finer, str(path))
+    assert torch.equal(init_model(same, torch.device("cpu"), True).update_block.gru04.convz.weight,
+                       src.update_block.gru04.convz.weight)
+    model = init_model(finer, torch.device("cpu"), True)
+    assert model.config.stride == 4
+    own, theirs = model.state_dict(), src.state_dict()
+    copied = [k for k, v in own.items() if k in theirs and v.shape == theirs[k].shape and torch.equal(v, theirs[k])]
+    assert len(copied) > 0.9 * len(own)  # the GRU, hourglass and U-Net carry over; reshaped tensors start fresh
+    assert torch.equal(own["update_block.gru04.convz.weight"], theirs["update_block.gru04.convz.weight"])

@@ -56,7 +56,8 @@ def build_components(config: TrainConfig, device: torch.device, *, warm_start: b
 def init_model(config: TrainConfig, device: torch.device, warm_start: bool) -> nn.Module:
     """The model of `config`; with --init, its weights: one checkpoint of the same architecture (strict), or
     for ivf a comma-separated list of checkpoints (e.g. official IGEV and MC-Stereo) copied by name and shape —
-    by name and shape too for a model given a refiner (`--set refine.stride=4`) on weights without one."""
+    by name and shape too for a model whose settings change its tensors against the checkpoint's: a refiner
+    (`--set refine.stride=4`) on weights without one, or another grid (`--set downsample=2` on 1/8 weights)."""
     import ivf.models
     from ivf.models.checkpoint import read_checkpoint
     from ivf.models.checkpoint import warm_start as copy_matching
@@ -65,7 +66,7 @@ def init_model(config: TrainConfig, device: torch.device, warm_start: bool) -> n
 
     paths = [p for p in (config.init or "").split(",") if p] if warm_start else []
     adds_refiner = bool(apply_settings(make_config(config.model, config.size), config.settings).refine.stride)
-    if len(paths) <= 1 and not (paths and (config.model == "ivf" or adds_refiner)):
+    if len(paths) <= 1 and not (paths and (config.model == "ivf" or adds_refiner or reshaped(config, paths[0]))):
         return ivf.models.load(config.model, checkpoint=paths[0] if paths else None, device=str(device),
                                size=config.size, precision="fp32", random_weights=not paths,
                                settings=config.settings)
@@ -81,6 +82,17 @@ def init_model(config: TrainConfig, device: torch.device, warm_start: bool) -> n
     if not report["loaded"]:
         raise UserError(f"--init {config.init}: no tensor fits the {config.model} {config.size} model")
     return model
+
+
+def reshaped(config: TrainConfig, path: str) -> bool:
+    """Whether the model `config` builds (its size and settings) has a tensor that checkpoint `path` lacks or holds
+    in another shape (it is then warm-started by name and shape instead of strictly)."""
+    import ivf.models
+    from ivf.models.checkpoint import read_checkpoint
+
+    own = ivf.models.load(config.model, size=config.size, random_weights=True, settings=config.settings).state_dict()
+    theirs = read_checkpoint(path).state_dict
+    return any(k not in theirs or tuple(theirs[k].shape) != tuple(v.shape) for k, v in own.items())
 
 
 def batchnorm2d_names(model: nn.Module, policy: str) -> list[str]:
