@@ -87,12 +87,14 @@ VARIANTS["ref2"] = ("the shipped ivf_small frozen + a refiner on the 1/2 grid tr
 # round 10 (README "Test-time input scale": the networks' median error falls when their 1/8 grid lands on finer
 # pixels): the shipped igev_small (30,000 steps, no refiner) fine-tuned on its own 1/8 grid, against the same
 # fine-tune on the 1/4 grid (the official layout: GRUs, volumes and U-Net output at 1/4), warm-started by name and
-# shape (the U-Net then runs on the full view; 11 tensors change shape and the 1/4 upsampler is new)
+# shape (the U-Net then runs on the full view; its last stem at 1/4 gets the 32 channels the 1/8 stem had, so the
+# matching head keeps its shape; the 1/4 stem and upsampler start new)
 IGEV_30K = str(Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / "igev_small.pt")
 IGEV_FT = ["--model", "igev", "--batchnorm", "frozen", "--init", IGEV_30K, "--lr", "1e-4"]
 VARIANTS["ft_igev8"] = ("the shipped igev_small fine-tuned on its 1/8 grid (peak lr 1e-4)", IGEV_FT)
 VARIANTS["ft_igev4"] = ("ft_igev8 on the 1/4 grid (downsample=2, U-Net on the full view; warm start by name and "
-                        "shape)", IGEV_FT + ["--set", "downsample=2", "--set", "concat.backbone_scale=1"])
+                        "shape)", IGEV_FT + ["--set", "downsample=2", "--set", "concat.backbone_scale=1",
+                                             "--set", "concat.stem_ch=16,32"])
 DEFAULT_VARIANTS = "base,bn_train,sep_corr,lr4e-4,real_data"
 # the realistic corpus and held-out set (seeds apart from the plain corpus 0..19,999 and held-out 1,000,000..)
 REAL_CORPUS = ["--style", "real", "--count", "5000", "--height", "235", "--width", "304", "--first-seed", "100000"]
