@@ -3,9 +3,10 @@
     .venv/bin/python tools/train_recipe2.py --root RUNS [--steps 30000] [--chunk 2000] [--models ...] [--until STEP]
         [--stop-by HH:MM]
 
-Five runs, one recipe, the same data in the same order: `ivf`, `igev`, `mc`, `mc+a` (MC-Stereo trained on its
-own inputs I_L', I_R up) and `igev_sym` (IGEV trained without the right-view degradation: the paper's
-protocol for its baselines). What the recipe ablation (tools/recipe_ablation.py, README "Recipe ablations")
+Six runs, one recipe, the same data in the same order: `ivf`, `igev`, `mc`, `mc+a` (MC-Stereo trained on its
+own inputs I_L', I_R up), `igev_sym` (IGEV trained without the right-view degradation: the paper's
+protocol for its baselines) and `igev_q` (IGEV on the 1/4 grid, from 2026-12-24: does a finer grid trained from
+scratch lift precision?). What the recipe ablation (tools/recipe_ablation.py, README "Recipe ablations")
 chose on held-out synthetic scenes only is in RECIPE / RUNS below. Round 2 (2,000 steps, README "Recipe
 ablations"): BatchNorm frozen at identity beat trained BatchNorm (mean held-out EPE 6.90 vs 7.21 px), so it
 stays frozen as in tools/train_small_models.py; a peak learning rate of 4e-4 beat 2e-4 (6.36 vs 6.90 px); IVF
@@ -58,6 +59,9 @@ RUNS = {
     "mc": ["--model", "mc"],
     "mc+a": ["--model", "mc+a"],
     "igev_sym": ["--model", "igev", "--symmetric"],
+    # the 1/4 grid trained from scratch (README "The long like-for-like runs": decided at step 10,000 against igev's
+    # curve); GRUs, volumes and the U-Net's output at 1/4, the U-Net on the full view
+    "igev_q": ["--model", "igev", "--set", "downsample=2", "--set", "concat.backbone_scale=1"],
 }
 # The runs' data by step ({root} = RUNS): from each start step on, every run reads that --data, so the five runs
 # switch at the same step and stay like for like. One phase so far: both data-switch trials (tools/data_switch_trial.py,
