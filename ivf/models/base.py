@@ -11,7 +11,7 @@ import torch.nn as nn
 
 from ivf.errors import UserError
 from ivf.models.branches import normalize
-from ivf.models.input_scale import resize_view, run_at_scale
+from ivf.models.input_scale import resize_views, run_at_scale
 from ivf.nn.confidence import with_texture
 from ivf.nn.refine import DisparityRefiner
 from ivf.padding import InputPadder
@@ -184,8 +184,7 @@ class StereoNetwork(nn.Module):
         config `input_scale` s, the grid of the views resized by s, as forward builds it (levels of volume_scale px)."""
         scale = self.config.input_scale
         if scale != 1:
-            left, right = resize_view(left, scale), resize_view(right, scale, min_side=1)
-            left_degraded = None if left_degraded is None else resize_view(left_degraded, scale)
+            left, right, left_degraded = resize_views(left, right, left_degraded, scale)
         l, r, ld, _ = self._prepare(left, right, left_degraded)
         with self._autocast(l.device):
             vols = self._volumes(l, r, ld)

@@ -44,6 +44,14 @@ def resize_view(img: torch.Tensor, scale: float, min_side: int = MIN_SIDE) -> to
     return F.interpolate(img.float(), size=size, mode="bilinear", align_corners=False, antialias=scale < 1)
 
 
+def resize_views(left: torch.Tensor, right: torch.Tensor, left_degraded: torch.Tensor | None, scale: float
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """The three views a model takes, resized by `scale`: left and I_L' at least MIN_SIDE px, the right view
+    from its own (possibly k-times smaller) size without that floor."""
+    return (resize_view(left, scale), resize_view(right, scale, min_side=1),
+            None if left_degraded is None else resize_view(left_degraded, scale))
+
+
 def disparity_back(disp: torch.Tensor | None, hw: tuple[int, int], scale: float) -> torch.Tensor | None:
     """B,1,h,w disparity at the scaled size (its px) -> B,1,H,W in the pair's own pixels."""
     if disp is None:
@@ -94,7 +102,6 @@ def run_at_scale(run: Callable[..., Prediction], scale: float, left: torch.Tenso
     check_input_scale(scale)
     hw = tuple(left.shape[-2:])
     callback = None if on_iteration is None else (lambda rec: on_iteration(record_back(rec, hw, scale)))
-    pred = run(resize_view(left, scale), resize_view(right, scale, min_side=1),
-               left_degraded=None if left_degraded is None else resize_view(left_degraded, scale),
-               on_iteration=callback, **kwargs)
+    left_s, right_s, ld_s = resize_views(left, right, left_degraded, scale)
+    pred = run(left_s, right_s, left_degraded=ld_s, on_iteration=callback, **kwargs)
     return prediction_back(pred, hw, scale)

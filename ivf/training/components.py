@@ -61,12 +61,9 @@ def init_model(config: TrainConfig, device: torch.device, warm_start: bool) -> n
     import ivf.models
     from ivf.models.checkpoint import read_checkpoint
     from ivf.models.checkpoint import warm_start as copy_matching
-    from ivf.models.configs import make_config
-    from ivf.models.settings import apply_settings
 
     paths = [p for p in (config.init or "").split(",") if p] if warm_start else []
-    adds_refiner = bool(apply_settings(make_config(config.model, config.size), config.settings).refine.stride)
-    if len(paths) <= 1 and not (paths and (config.model == "ivf" or adds_refiner or reshaped(config, paths[0]))):
+    if len(paths) <= 1 and not (paths and (config.model == "ivf" or reshaped(config, paths[0]))):
         return ivf.models.load(config.model, checkpoint=paths[0] if paths else None, device=str(device),
                                size=config.size, precision="fp32", random_weights=not paths,
                                settings=config.settings)
