@@ -8,6 +8,7 @@ import pytest
 from ivf.data.augment import AugmentConfig, Augmentor, sample_degradation, source_size
 from ivf.data.render import Layer, Surface, render
 from ivf.data.synthetic import SyntheticConfig, generate
+from ivf.data.warp_check import warp_mae
 from ivf.degradation import Degradation, align, degrade, match_quality
 from ivf.errors import UserError
 
@@ -21,16 +22,6 @@ def raw(seed: int = 0, cfg: SyntheticConfig = SCENE) -> dict:
     p = generate(seed, cfg)
     return {"left": p.left, "right": p.right, "disp": p.disp, "valid": None, "name": f"s{seed}",
             "occlusion": p.occlusion}
-
-
-def warp_mae(left, right, disp, mask) -> float:
-    h, w = disp.shape
-    map_x = (np.arange(w, dtype=np.float32)[None, :] - np.nan_to_num(disp)).astype(np.float32)
-    map_y = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, axis=1)
-    warped = cv2.remap(right.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR)
-    inside = (map_x >= 0) & (map_x <= w - 1)
-    err = np.abs(warped - left.astype(np.float32)).mean(axis=2)
-    return float(err[mask & inside].mean())
 
 
 def test_output_shapes_and_types():

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from ivf.calibration import Calibration
+from ivf.data.warp_check import encoding_check, gt_wins
 from ivf.errors import UserError
 from ivf.io import (
     Scene,
@@ -186,32 +187,18 @@ def test_bundled_samples_load(repo_root):
         assert (d / "LICENSE.md").is_file() and (d / "SOURCE.md").is_file()
 
 
-def _gray(img):
-    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
-
-
 def test_gt_photometric_warp(scene_dir):
     """The right view warped by the GT (x − d) reproduces the left better than wrongly encoded GT does.
 
-    Catches sign, scale and row-flip errors in our reading of the scenes. The right image's global
-    mean/std are matched to the left's first (ETH3D's cameras differ in gain).
+    Catches sign, scale and row-flip errors in our reading of the scenes. The warped right view's mean/std
+    are matched to the left's first (ETH3D's cameras differ in gain); each encoding is scored over its own
+    valid, in-bounds pixels (KITTI's GT is sparse).
     """
     scene = load_scene(scene_dir)
-    left, right, d = _gray(scene.left), _gray(scene.right), scene.disp
-    right = (right - right.mean()) / right.std() * left.std() + left.mean()
-    h, w = d.shape
-    xs = np.tile(np.arange(w, dtype=np.float32), (h, 1))
-    ys = np.tile(np.arange(h, dtype=np.float32)[:, None], (1, w))
-    variants = {"gt": d, "x0.9": d * 0.9, "x1.1": d * 1.1, "+2px": d + 2, "flipud": np.flipud(d),
-                "negated": -d, "zero": d * 0}
-    mae = {}
-    for name, v in variants.items():  # each over its own valid, in-bounds pixels (KITTI's GT is sparse)
-        with np.errstate(invalid="ignore"):
-            ok = np.isfinite(v) & (xs - v >= 0) & (xs - v <= w - 1)
-        assert ok.sum() > 1000, f"{name}: only {ok.sum()} valid pixels"
-        warped = cv2.remap(right, xs - np.nan_to_num(v), ys, cv2.INTER_LINEAR)
-        mae[name] = float(np.abs(warped - left)[ok].mean())
-    assert min(mae, key=mae.get) == "gt", mae
+    left, right = (cv2.cvtColor(v, cv2.COLOR_RGB2GRAY) for v in (scene.left, scene.right))
+    assert np.isfinite(scene.disp).sum() > 1000
+    mae = encoding_check(left, right, scene.disp, normalise=True)
+    assert gt_wins(mae), mae
 
 
 def test_writing_an_image_to_an_unknown_extension_is_a_clear_error(tmp_path):

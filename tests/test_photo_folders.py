@@ -9,12 +9,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from test_synthetic import warp_mae
 
 from ivf.data import textures
 from ivf.data.corpus import main as corpus_main
 from ivf.data.corpus import write_corpus
 from ivf.data.synthetic import SyntheticConfig, generate
+from ivf.data.warp_check import warp_mae
 from ivf.errors import UserError
 
 

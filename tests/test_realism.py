@@ -5,13 +5,13 @@ from __future__ import annotations
 import hashlib
 from dataclasses import replace
 
-import cv2
 import numpy as np
 import pytest
 
 from ivf.data import realism
 from ivf.data.realism import REAL, Realism
 from ivf.data.synthetic import SyntheticConfig, generate
+from ivf.data.warp_check import warp_mae
 from ivf.errors import UserError
 
 SMALL = SyntheticConfig(height=96, width=128, max_disp=64.0)
@@ -22,20 +22,6 @@ EFFECTS = {
     "defocus": Realism(defocus=1.5), "motion": Realism(motion_blur_prob=1.0), "noise": Realism(shot_noise=4.0),
     "all": REAL,
 }
-
-
-def normalised_warp_mae(left, right, disp, mask) -> float:
-    """|left − right(x − d)| after matching the warped right view's mean and std to the left's (per channel),
-    as the shared data's own check does for exposure differences."""
-    h, w = disp.shape
-    map_x = (np.arange(w, dtype=np.float32)[None, :] - disp).astype(np.float32)
-    map_y = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, axis=1)
-    warped = cv2.remap(right.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR)
-    lf = left.astype(np.float32)
-    for c in range(3):
-        a, b = warped[..., c][mask], lf[..., c][mask]
-        warped[..., c] = (warped[..., c] - a.mean()) / max(a.std(), 1e-3) * b.std() + b.mean()
-    return float(np.abs(warped - lf).mean(axis=2)[mask].mean())
 
 
 def test_all_off_renders_the_pairs_of_before():
@@ -58,8 +44,9 @@ def test_each_effect_is_deterministic_changes_the_pair_and_keeps_the_gt_check(na
     for seed in range(4):
         p = generate(seed, cfg)
         visible = ~p.occlusion
-        gt = normalised_warp_mae(p.left, p.right, p.disp, visible)
-        wrong = [normalised_warp_mae(p.left, p.right, d, visible) for d in (p.disp * 0.9, p.disp * 1.1, p.disp + 2)]
+        gt = warp_mae(p.left, p.right, p.disp, visible, normalise=True)
+        wrong = [warp_mae(p.left, p.right, d, visible, normalise=True)
+                 for d in (p.disp * 0.9, p.disp * 1.1, p.disp + 2)]
         wins += gt < min(wrong)
     assert wins >= 3  # a pair may be near-textureless or tiny-disparity, where a wrong encoding ties
 

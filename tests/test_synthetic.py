@@ -8,19 +8,10 @@ import pytest
 from ivf.data import textures
 from ivf.data.render import Layer, Surface, render
 from ivf.data.synthetic import SyntheticConfig, generate, sample_scene
+from ivf.data.warp_check import warp_mae
 from ivf.errors import UserError
 
 SMALL = SyntheticConfig(height=96, width=128, max_disp=64.0)
-
-
-def warp_mae(left: np.ndarray, right: np.ndarray, disp: np.ndarray, mask: np.ndarray) -> float:
-    """Mean |left − right(x − d)| (grey levels, channel mean) over mask, right sampled with cv2.remap."""
-    h, w = disp.shape
-    map_x = (np.arange(w, dtype=np.float32)[None, :] - disp).astype(np.float32)
-    map_y = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, axis=1)
-    warped = cv2.remap(right.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR)
-    err = np.abs(warped - left.astype(np.float32)).mean(axis=2)
-    return float(err[mask].mean())
 
 
 def flat_layer(d: float, x0: int, y0: int, h: int, w: int, colour) -> Layer:
