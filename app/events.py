@@ -8,7 +8,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from app import loading
-from app.page import SOURCE_UPLOAD, Page, viser_embed
+from app.page import OWN_SCALE, SOURCE_UPLOAD, Page, viser_embed
 from app.probe import ProbeResult, probe_figure, probe_run
 from app.run import pushed, pushed_run, run_stream
 from app.samples import Sample, by_name, default_sample
@@ -36,7 +36,7 @@ class Request:
     models: tuple = ("sgbm", "ivf")
     iters: int = 8
     phase2: int | None = 4
-    input_scale: float = 1.0
+    input_scale: object = OWN_SCALE
     probe_text: str = ""
     cases: bool = True
     sweep_factors: str = "1:8:1"
@@ -54,7 +54,7 @@ class Request:
                            noise_sigma=float(self.noise or 0), jpeg_quality=int(self.jpeg) if self.jpeg else None)
         return RunSettings(models=tuple(self.models or ()), degradation=spec, iters=int(self.iters),
                            phase2_start=int(self.phase2) if self.phase2 else None,
-                           input_scale=float(self.input_scale or 1.0),
+                           input_scale=parse_input_scale(self.input_scale),
                            probe=parse_probe(self.probe_text) if probe else None, probe_cases=bool(self.cases))
 
 
@@ -74,6 +74,16 @@ def file_path(f) -> str | None:
     if isinstance(f, dict):
         return f.get("path") or f.get("name")
     return getattr(f, "path", None) or getattr(f, "name", None) or str(f)
+
+
+def parse_input_scale(value: Any) -> float | None:
+    """The page's input-scale choice -> None (each model's own) or the factor."""
+    if value in (None, "", OWN_SCALE):
+        return None
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise UserError(f"input scale {value!r}: choose {OWN_SCALE!r} or a factor such as 1.25") from None
 
 
 def parse_probe(value: Any) -> tuple[int, int] | None:

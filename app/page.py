@@ -9,6 +9,9 @@ from app.session import MAX_ITERS, MODEL_NAMES
 from app.sinks import METRIC_COLUMNS
 from ivf.degradation import COLOR_MODES
 
+OWN_SCALE = "own"  # the input-scale choice that leaves each model its default
+INPUT_SCALES = (OWN_SCALE, "0.5", "0.75", "1", "1.25", "1.5", "2")
+
 MODEL_LABELS = {"sgbm": "SGBM (OpenCV)", "ivf": "IVF-AStereo", "igev": "IGEV-Stereo", "mc": "MC-Stereo",
                 "mc+a": "MC-Stereo+A"}
 SOURCE_SAMPLE, SOURCE_UPLOAD = "bundled pair", "my upload"
@@ -110,9 +113,10 @@ def _inputs_column(samples: list[Sample], first: Sample | None) -> dict:
         c["iters"] = gr.Slider(1, MAX_ITERS, value=DEFAULT_ITERS, step=1, label="iterations")
         c["phase2"] = gr.Slider(1, MAX_ITERS + 1, value=DEFAULT_PHASE2, step=1, label="IVF phase-2 start",
                                 info="first iteration whose GRU1 cost feeds GRU2; above the iterations = never")
-        c["input_scale"] = gr.Slider(0.5, 2, value=1, step=0.25, label="input scale",
-                                     info="run every model on the pair resized by this factor (answers in the "
-                                          "pair's pixels)")
+        c["input_scale"] = gr.Dropdown(list(INPUT_SCALES), value=OWN_SCALE, label="input scale",
+                                       info="run every model on the pair resized by this factor (answers in the "
+                                            "pair's pixels); 'own': each model's default (README \"Test-time "
+                                            "input scale\")")
     with gr.Row():
         c["probe_text"] = gr.Textbox("", label="probe pixel x, y (or click the left image)", scale=2)
         c["cases"] = gr.Checkbox(True, label="cost cases (ideal / asym / degraded)", scale=1)

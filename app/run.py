@@ -183,7 +183,8 @@ def add_case_volumes(session: Session, pair: Pair, prep: Prepared, settings: Run
     t = time.perf_counter()
     try:
         res.case_volumes = _FORWARD.submit(case_volumes, model, pair.left, prep.right_given, prep.left_degraded,
-                                           prep.right_original).result()  # on the one forward thread
+                                           prep.right_original,  # on the one forward thread, on the run's grid
+                                           scale=getattr(res.prediction, "input_scale", None)).result()
     except UserError as exc:
         return f"{res.model}: no cost volumes for the probe ({exc})"
     res.case_seconds = time.perf_counter() - t

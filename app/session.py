@@ -35,8 +35,9 @@ class RunSettings:
     networks (the page's default is the shipped small models' own, 8); phase2_start: IVF's first phase-2
     iteration (None = the model's default); probe: (x, y) pixel of the cost probe in left-image pixels (None =
     image centre); probe_cases: also build the ideal / asymmetric / degraded-symmetric cost volumes (three
-    extra volume passes per network); input_scale: every model runs on the pair resized by this factor and
-    answers in the pair's pixels (the `input_scale` setting; 1 = as given)."""
+    extra volume passes per network); input_scale: every model runs on the pair resized by exactly this factor
+    and answers in the pair's pixels (the `input_scale` setting; 1 = as given); None = each model's own (the
+    shipped networks' test-time scale within their disparity budget, SGBM's 1)."""
 
     models: tuple[str, ...] = ("sgbm",)
     degradation: Degradation = field(default_factory=Degradation)
@@ -44,7 +45,7 @@ class RunSettings:
     phase2_start: int | None = None
     probe: tuple[int, int] | None = None
     probe_cases: bool = True
-    input_scale: float = 1.0
+    input_scale: float | None = None
 
     def __post_init__(self) -> None:
         if not self.models:
@@ -279,13 +280,16 @@ class Session:
         except ImportError:
             return None
 
-    def model(self, name: str, *, phase2_start: int | None = None, input_scale: float = 1.0) -> tuple[Any, str]:
+    def model(self, name: str, *, phase2_start: int | None = None, input_scale: float | None = None
+              ) -> tuple[Any, str]:
         """(model, label) built once per (name, checkpoint, phase2_start, input_scale); a bad checkpoint or
-        scale -> UserError."""
+        scale -> UserError. input_scale None: the model's own; a number: exactly that (no disparity budget)."""
         ckpt = self.checkpoint_for(name)
         overrides = {"phase2_start": int(phase2_start)} if (name == "ivf" and phase2_start) else {}
-        if float(input_scale) != 1:
+        if input_scale is not None:
             overrides["input_scale"] = float(input_scale)
+            if name != "sgbm":
+                overrides["scale_budget_px"] = 0.0
         key = (name, str(ckpt), tuple(sorted(overrides.items())))
         with self._model_lock:  # one lock per model: SGBM need not wait while a network is being built
             lock = self._key_locks.setdefault(key, threading.Lock())
@@ -363,7 +367,7 @@ class Session:
     def cache_key(self, pair: Pair, spec: Degradation, model: str, settings: RunSettings) -> tuple:
         iters = 0 if model == "sgbm" else int(settings.iters)
         p2 = settings.phase2_start if model == "ivf" else None
-        return (pair.key, spec, model, iters, p2, float(settings.input_scale), str(self.checkpoint_for(model)),
+        return (pair.key, spec, model, iters, p2, settings.input_scale, str(self.checkpoint_for(model)),
                 self.precision)
 
     def recording_url(self, rrd: str | Path) -> str | None:

@@ -63,6 +63,8 @@ class Prediction:
     volume_scale: pixels of the full-resolution image per volume level and per volume pixel (4 or 8; the stride
       over config `input_scale` when the model ran on a resized pair).
     volume_origin: padding offset (full-res px) of the image inside the volumes' padded grid.
+    input_scale: the factor the pair was resized by for this run (1 = as given; config `input_scale`, or 1 where
+      its disparity budget kept the pair at its size): pass it to `cost_volumes(..., scale=)` for the same grid.
     confidence: B,1,H,W in [0, 1] — how far the estimate can be trusted (ivf.nn.confidence: the matching
       distribution's mass within one level of the estimate for the networks, left-right consistency for
       SGBM); computed in eval mode, None in training mode.
@@ -78,6 +80,7 @@ class Prediction:
     volume_scale: float = 4
     volume_origin: tuple[float, float] = (0, 0)  # (x, y) of the image's pixel 0 inside the padded volume grid
     confidence: torch.Tensor | None = None
+    input_scale: float = 1.0
 
     def cost_at(self, x: int, y: int, batch: int = 0) -> dict[str, CostCurve]:
         """Cost distributions of each traced volume at full-resolution pixel (x, y), without re-running.

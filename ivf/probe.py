@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ivf.evaluation.distortion import CASES, COMPARED, cost_volumes, distribution_distortion
+from ivf.evaluation.distortion import CASES, COMPARED, cost_volumes, distribution_distortion, run_scale
 from ivf.prediction import CostCurve, Prediction, curve_at, volume_cell
 
 FLAT_ENTROPY = 0.9  # normalised entropy (H / log D) from which a distribution counts as flat
@@ -35,16 +35,20 @@ class PixelCosts:
 
 
 def case_volumes(model: Any, left: np.ndarray, right_given: np.ndarray, left_degraded: np.ndarray,
-                 right_original: np.ndarray | None = None) -> dict[str, dict[str, torch.Tensor]]:
+                 right_original: np.ndarray | None = None, *, scale: float | None = None
+                 ) -> dict[str, dict[str, torch.Tensor]]:
     """{case: {"cor"|"cat": 1,D,h,w logits}} for the three cases; "ideal" needs the undegraded right view.
 
     left: the full-quality left view; right_given: the degraded right view as the model gets it; left_degraded:
-    I_L' (the left degraded to match); all H,W[,3] 0..255 numpy."""
+    I_L' (the left degraded to match); all H,W[,3] 0..255 numpy. scale: the input scale of the run being probed
+    (`Prediction.input_scale`), so every case sits on its grid; None: the model's choice for the given pair."""
+    if scale is None:  # one grid for the three cases: the one the given pair runs at
+        scale = run_scale(model, left, right_given)
     out = {}
     if right_original is not None:
-        out["ideal"] = cost_volumes(model, left, right_original, left_degraded=left)
-    out["asym"] = cost_volumes(model, left, right_given, left_degraded=left)
-    out["degraded"] = cost_volumes(model, left_degraded, right_given, left_degraded=left_degraded)
+        out["ideal"] = cost_volumes(model, left, right_original, left_degraded=left, scale=scale)
+    out["asym"] = cost_volumes(model, left, right_given, left_degraded=left, scale=scale)
+    out["degraded"] = cost_volumes(model, left_degraded, right_given, left_degraded=left_degraded, scale=scale)
     return out
 
 

@@ -14,7 +14,7 @@ import torch.nn.functional as F
 
 from app import loading
 from app import run as app_run
-from app.events import parse_probe
+from app.events import Request, parse_input_scale, parse_probe
 from app.probe import probe_run
 from app.samples import discover
 from app.session import Pair, RunSettings, Session
@@ -59,7 +59,7 @@ class FakeNet(torch.nn.Module):
         return Prediction(disparity=d, trace=records if trace else None,
                           volumes={k: F.log_softmax(v, 1) for k, v in vols.items()} if trace else None)
 
-    def cost_volumes(self, left, right, left_degraded=None):
+    def cost_volumes(self, left, right, left_degraded=None, *, scale=None):
         b, _, h, w = left.shape
         levels = torch.arange(12, dtype=torch.float32).view(1, 12, 1, 1) * 4
         sharp = 1.0 if right.shape[-1] == w else 0.3
@@ -187,7 +187,7 @@ def test_the_input_scale_reaches_every_model_and_keys_the_cache(tmp_path, monkey
     built = []
 
     def scaled_factory(name, checkpoint=None, device="cpu", size="small", precision="fp32", **overrides):
-        built.append((name, overrides.get("input_scale")))
+        built.append((name, overrides.get("input_scale"), overrides.get("scale_budget_px")))
         if name == "sgbm":
             from ivf.models.sgbm import build_sgbm
 
@@ -200,7 +200,9 @@ def test_the_input_scale_reaches_every_model_and_keys_the_cache(tmp_path, monkey
     calls = session.forward_calls
     scaled = list(app_run.run_stream(session, pair, settings(factor=1.0, color="rgb", input_scale=1.5)))[-1]
     assert session.forward_calls == calls + 2  # both models anew: the scale is part of the cache key
-    assert ("sgbm", 1.5) in built and ("ivf", 1.5) in built and ("sgbm", None) in built
+    # a chosen scale is exactly that (the networks' disparity budget off); none chosen: each model's own
+    assert ("sgbm", 1.5, None) in built and ("ivf", 1.5, 0.0) in built and ("sgbm", None, None) in built
+    assert ("ivf", None, None) in built
     sgbm = [r for r in scaled.metrics if r["model"] == "sgbm"][0]
     assert sgbm["EPE"] < 1.0  # the 4 px shift, answered in the pair's pixels (not 6 px of the resized one)
     assert [r["model"] for r in plain.metrics] == [r["model"] for r in scaled.metrics]
@@ -426,6 +428,10 @@ def test_bad_settings():
         RunSettings(degradation="k=2")
     with pytest.raises(UserError, match="x, y"):
         parse_probe("12")
+    assert parse_input_scale("own") is None and parse_input_scale(None) is None and parse_input_scale("1.25") == 1.25
+    assert Request().settings().input_scale is None  # the page's default: each model's own
+    with pytest.raises(UserError, match="input scale 'big'"):
+        parse_input_scale("big")
 
 
 # ------------------------------------------------------------------------------------------------ samples

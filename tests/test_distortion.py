@@ -26,7 +26,7 @@ class VolumeStub(torch.nn.Module):
 
     name = "stub"
 
-    def cost_volumes(self, left, right, left_degraded=None):
+    def cost_volumes(self, left, right, left_degraded=None, *, scale=None):
         right = align_tensor(right, left.shape[-2:])  # B,3,H,W
         lum_l = F.avg_pool2d(left.mean(1, keepdim=True), 4)  # B,1,H/4,W/4
         lum_r = F.avg_pool2d(right.mean(1, keepdim=True), 4)  # B,1,H/4,W/4
@@ -231,7 +231,7 @@ class SelfDegradingStub(VolumeStub):
     """Like ivf / mc+a: the correlation volume is built from I_L' — inferred by the model (here: the left blurred)
     when the caller gives none — so a study that omits left_degraded measures case (c) twice."""
 
-    def cost_volumes(self, left, right, left_degraded=None):
+    def cost_volumes(self, left, right, left_degraded=None, *, scale=None):
         cor_left = left_degraded if left_degraded is not None else F.avg_pool2d(left, 5, 1, 2)
         return {"cor": super().cost_volumes(cor_left, right)["cor"], "cat": super().cost_volumes(left, right)["cat"]}
 

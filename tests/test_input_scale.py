@@ -7,7 +7,14 @@ from test_models import pair, tiny
 
 from ivf.errors import UserError
 from ivf.models import load
-from ivf.models.input_scale import check_input_scale, run_at_scale, scaled_size
+from ivf.models.input_scale import (
+    budget_scale,
+    check_input_scale,
+    check_scale_budget,
+    coarse_disparity_px,
+    run_at_scale,
+    scaled_size,
+)
 from ivf.prediction import IterationRecord, Prediction
 
 
@@ -85,3 +92,51 @@ def test_the_scale_is_a_setting_and_one_is_the_plain_forward():
         assert torch.equal(plain(left, right, iters=2).disparity, same(left, right, iters=2).disparity)
     with pytest.raises(UserError, match="input_scale"):
         load("igev", size="small", random_weights=True, settings=["input_scale=0"])
+
+
+def test_the_budget_keeps_a_scale_only_where_the_disparities_leave_room():
+    assert budget_scale(1.25, 128.0, 100.0) == 1.25  # 125 <= 128
+    assert budget_scale(1.25, 128.0, 103.0) == 1.0  # 128.75 > 128: the pair stays at its size
+    assert budget_scale(1.25, 0.0, 500.0) == 1.25  # budget off
+    assert budget_scale(1.0, 10.0, 500.0) == 1.0
+    disp = torch.zeros(2, 1, 10, 10)
+    disp[1, 0] = torch.arange(100, dtype=torch.float32).view(10, 10)  # item 1's 99th percentile: 98.01
+    assert coarse_disparity_px(disp) == pytest.approx(98.01, abs=1e-3)  # a batch: its largest item
+    with pytest.raises(UserError, match="scale_budget_px must be 0"):
+        check_scale_budget(-1.0)
+    with pytest.raises(UserError, match="scale_budget_px must be 0"):
+        tiny("ivf", scale_budget_px=float("nan"))
+
+
+@pytest.mark.parametrize("coarse_px, expected", [(40.0, 1.25), (60.0, 1.0)])
+def test_a_network_with_a_budget_runs_a_coarse_pass_and_then_the_scale_it_allows(monkeypatch, coarse_px, expected):
+    model = tiny("ivf", input_scale=1.25, scale_budget_px=64.0).eval()
+    calls = []
+    real = model._predict
+
+    def spy(left, right, **kw):
+        calls.append(tuple(left.shape[-2:]))
+        if len(calls) == 1:  # the coarse pass: a pair whose disparities reach coarse_px (its own px: half)
+            h, w = left.shape[-2:]
+            return Prediction(disparity=torch.full((1, 1, h, w), coarse_px / 2))
+        return real(left, right, **kw)
+
+    monkeypatch.setattr(model, "_predict", spy)
+    left, right, _ = pair(h=128, w=192)
+    with torch.no_grad():
+        pred = model(left, right, iters=2, trace=True)
+    scaled = (160, 240) if expected == 1.25 else (128, 192)
+    assert calls == [(64, 96), scaled]
+    assert pred.input_scale == expected and pred.disparity.shape == (1, 1, 128, 192)
+    assert pred.volume_scale == pytest.approx(8 / expected)
+    calls.clear()
+    with torch.no_grad():  # the probe's volumes: the run's grid when its scale is given, no coarse pass
+        vols = model.cost_volumes(left, right, scale=pred.input_scale)
+    assert calls == [] and {k: v.shape for k, v in vols.items()} == {k: v.shape for k, v in pred.volumes.items()}
+
+
+def test_without_a_budget_no_coarse_pass_runs(monkeypatch):
+    model = tiny("ivf", input_scale=1.25).eval()
+    left, right, _ = pair(h=64, w=96)
+    monkeypatch.setattr(model, "_predict", lambda *a, **k: pytest.fail("no pass may run"))
+    assert model.run_scale(left, right) == 1.25

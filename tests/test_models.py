@@ -431,3 +431,23 @@ def test_refine_settings_are_checked_and_survive_a_checkpoint(tmp_path):
 
     save_checkpoint(tmp_path / "plain.pt", tiny("igev"))
     assert checkpoint_has_refiner(tmp_path / "m.pt") and not checkpoint_has_refiner(tmp_path / "plain.pt")
+
+
+def test_set_test_time_changes_only_test_time_fields_and_keeps_every_weight(tmp_path):
+    from ivf.models.checkpoint import set_test_time
+
+    model = tiny("ivf")
+    src, out = tmp_path / "a.pt", tmp_path / "b.pt"
+    save_checkpoint(src, model, {"steps": 5})
+    cfg = set_test_time(src, out, input_scale=1.25, scale_budget_px=96.0, reason="a rule")
+    assert cfg["input_scale"] == 1.25 and cfg["scale_budget_px"] == 96.0
+    a, b = read_checkpoint(src), read_checkpoint(out)
+    assert a.state_dict.keys() == b.state_dict.keys()
+    assert all(torch.equal(a.state_dict[k], b.state_dict[k]) for k in a.state_dict)
+    assert b.meta["steps"] == 5 and b.meta["test_time"] == {"input_scale": 1.25, "scale_budget_px": 96.0,
+                                                            "reason": "a rule"}
+    loaded = load("ivf", checkpoint=out)
+    assert loaded.config.input_scale == 1.25 and loaded.config.scale_budget_px == 96.0
+    assert load("ivf", checkpoint=out, settings=["input_scale=1"]).config.input_scale == 1.0
+    with pytest.raises(UserError, match="hidden: not a test-time setting"):
+        set_test_time(src, hidden=(8,), reason="no")

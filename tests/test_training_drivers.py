@@ -658,3 +658,54 @@ def test_test_scale_keeps_one_unless_a_scale_gains_enough_without_more_bad2(tmp_
     out = capsys.readouterr().out
     assert "| ivf | 1.950 / 10.00 / 0.500 | 2.150 / 10.00 / 0.500 | s = 0.75" in out
     assert "| sgbm |" in out and "| sgbm | 5.150 / 10.00 / 0.500 | 5.150 / 10.00 / 0.500 | s = 1 " in out
+
+
+def test_scale_budget_enlarges_only_where_the_coarse_disparity_leaves_room(tmp_path):
+    import json
+
+    import scale_budget as sb
+
+    # two scenes per set; ivf is better at 1.25 on the small-disparity scene "a", worse on the large one "b"
+    def rows(scale):
+        out = []
+        for m in sb.NETWORKS:
+            for f in sb.FACTORS:
+                for scene, e1, e125 in (("a", 2.0, 1.0), ("b", 3.0, 5.0)):
+                    out.append({"model": m, "scene": scene, "factor": f, "color": "gray",
+                                "epe": e1 if scale == 1 else e125, "bad2": 10.0 if scale == 1 else 9.0,
+                                "median": 0.5})
+        return out
+
+    for name in sb.SETS:
+        for s in (1.0, sb.UP):
+            sb.score_file(name, s, tmp_path).write_text(json.dumps({"results": rows(s), "summary": []}))
+    p99 = {name: {m: {sb.cell_key(sc, f): d for sc, d in (("a", 40.0), ("b", 150.0)) for f in sb.FACTORS}
+                  for m in sb.NETWORKS} for name in sb.SETS}
+    base = sb.policy_cells(p99, None, tmp_path)["ivf"]
+    assert all(c["epe"] == 2.5 and c["up"] == 0 for c in base.values())
+    small = sb.policy_cells(p99, 64.0, tmp_path)["ivf"]  # 1.25 · 40 = 50 <= 64: only "a" is enlarged
+    assert all(c["epe"] == 2.0 and c["up"] == 0.5 and c["bad2"] == 9.5 for c in small.values())
+    everything = sb.policy_cells(p99, 1000.0, tmp_path)["ivf"]
+    assert all(c["epe"] == 3.0 for c in everything.values())
+    v = sb.verdict(p99, tmp_path)
+    assert v["ivf"]["adopt"] and v["ivf"]["best"] == 64.0  # the first budget with the lowest mean: 48 < 50 is not
+    assert "adopts T = 64" in sb.report(p99, tmp_path)
+
+    from test_models import tiny
+
+    from ivf.models import load
+    from ivf.models.checkpoint import save_checkpoint
+
+    dest = tmp_path / "ship"
+    dest.mkdir()
+    for m in sb.NETWORKS:  # every fake network gains at 1.25 above; only the shipped files of the adopters change
+        stem = "mca" if m == "mc+a" else m
+        save_checkpoint(dest / f"{stem}_small.pt", tiny(m))
+        (dest / f"{stem}_small.md").write_text(f"# {m}\n")
+    assert sb.ship(dest, p99, "2026-12-24", tmp_path) == list(sb.NETWORKS)
+    model = load("mc+a", checkpoint=dest / "mca_small.pt")
+    assert model.config.input_scale == 1.25 and model.config.scale_budget_px == 64.0
+    card = (dest / "mca_small.md").read_text()
+    assert "## Test-time scale" in card and "within a `scale_budget_px` of 64" in card
+    sb.ship(dest, p99, "2026-12-24", tmp_path)
+    assert (dest / "mca_small.md").read_text().count("## Test-time scale") == 1  # once

@@ -63,6 +63,13 @@ def run(args: argparse.Namespace) -> int:
     if args.model not in ivf.models.NETWORKS:
         raise UserError(f"--model {args.model!r} cannot be exported: choose one of {', '.join(ivf.models.NETWORKS)}")
     model = ivf.models.load(args.model, checkpoint=args.checkpoint, size=args.size, settings=args.settings)
+    cfg = model.config
+    if cfg.scale_budget_px > 0 and not any(s.split("=")[0].strip() == "input_scale" for s in args.settings or ()):
+        # the checkpoint's own test-time scale depends on each pair; a graph has one size: export the network
+        print(f"note: {args.model}'s default test-time scale ({cfg.input_scale:g} within a {cfg.scale_budget_px:g} px "
+              "disparity budget) is not part of the graph: it runs at the size given (input_scale 1)", file=sys.stderr)
+        model = ivf.models.load(args.model, checkpoint=args.checkpoint, size=args.size,
+                                settings=[*(args.settings or ()), "input_scale=1", "scale_budget_px=0"])
     iters = args.iters or model.default_iters
     report = export_onnx(model, args.onnx, args.height, args.width, iters)
     print(f"wrote {report.path} ({report.path.stat().st_size / 2**20:.1f} MiB, {args.height}x{args.width}, "

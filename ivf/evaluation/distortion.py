@@ -91,12 +91,25 @@ def volume_valid_mask(gt_px: np.ndarray, volume_hw: tuple[int, int], divisor: in
     return cells[rows, cols]
 
 
+def run_scale(model: Any, left: np.ndarray, right: np.ndarray) -> float | None:
+    """The input scale `model` runs this pair at (`run_scale` of ivf.models' networks; None for other models).
+
+    left: H,W[,3] 0..255; right: the right view as given."""
+    choose = getattr(model, "run_scale", None)
+    if not callable(choose):
+        return None
+    device = model_device(model)
+    with torch.inference_mode():
+        return float(choose(image_tensor(left, device), image_tensor(right, device)))
+
+
 def cost_volumes(model: Any, left: np.ndarray, right: np.ndarray,
-                 left_degraded: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+                 left_degraded: np.ndarray | None = None, *, scale: float | None = None) -> dict[str, torch.Tensor]:
     """`model.cost_volumes` on numpy images (0..255; right as given) -> {"cor"/"cat": 1,D,h,w logits, CPU}.
 
     left_degraded: I_L' for models whose correlation branch takes it (ivf, mc+a); pass the left view itself
-    when it is already degraded (case (c)), so it is not degraded a second time.
+    when it is already degraded (case (c)), so it is not degraded a second time. scale: the input scale to build
+    the volumes at (a run's `Prediction.input_scale`); None: the model's own choice for these views.
     """
     if not callable(getattr(model, "cost_volumes", None)):  # not one of ivf.models: no contract to rely on
         raise UserError(f"{type(model).__name__} exposes no cost volumes (no cost_volumes method): use ivf, igev, "
@@ -104,7 +117,8 @@ def cost_volumes(model: Any, left: np.ndarray, right: np.ndarray,
     device = model_device(model)
     ld = None if left_degraded is None else image_tensor(left_degraded, device)
     with torch.inference_mode():
-        vols = model.cost_volumes(image_tensor(left, device), image_tensor(right, device), left_degraded=ld)
+        at = {} if scale is None else {"scale": scale}
+        vols = model.cost_volumes(image_tensor(left, device), image_tensor(right, device), left_degraded=ld, **at)
     if not vols:
         raise UserError(f"model {getattr(model, 'name', model)!r} exposes no cost volumes (OpenCV SGBM keeps "
                         "its costs internal): use ivf, igev, mc or mc+a")
@@ -131,11 +145,13 @@ def distortion_maps(model: Any, left: np.ndarray, right: np.ndarray, factor: flo
     left_matched = match_quality(left, Degradation(factor=factor, color=color))  # I_L', H,W,3
     # every case names the correlation branch's left view: models that would otherwise build I_L' themselves
     # (ivf, mc+a) must see the plain left view in the ideal and asymmetric cases, or case (b) equals case (c)
-    ideal = cost_volumes(model, left, right, left_degraded=left)
+    # at the pair's own grid (scale 1) whatever input scale the model would run at: the study compares volumes
+    # cell by cell, and a disparity budget could otherwise put the cases on different grids
+    ideal = cost_volumes(model, left, right, left_degraded=left, scale=1.0)
     if not ideal:
         raise UserError(f"model {getattr(model, 'name', model)!r} returned none of the volumes {VOLUMES}")
-    cases = {"asym": cost_volumes(model, left, small, left_degraded=left),
-             "degraded": cost_volumes(model, left_matched, small, left_degraded=left_matched)}
+    cases = {"asym": cost_volumes(model, left, small, left_degraded=left, scale=1.0),
+             "degraded": cost_volumes(model, left_matched, small, left_degraded=left_matched, scale=1.0)}
     # Networks build their volumes on the padded input grid: keep only the cells over the image.
     divisor = int(getattr(getattr(model, "config", None), "pad_divisor", 1))
     volume_hw = tuple(next(iter(ideal.values())).shape[-2:])

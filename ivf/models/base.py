@@ -11,7 +11,13 @@ import torch.nn as nn
 
 from ivf.errors import UserError
 from ivf.models.branches import normalize
-from ivf.models.input_scale import resize_views, run_at_scale
+from ivf.models.input_scale import (
+    COARSE_SCALE,
+    budget_scale,
+    coarse_disparity_px,
+    resize_views,
+    run_at_scale,
+)
 from ivf.nn.confidence import with_texture
 from ivf.nn.refine import DisparityRefiner
 from ivf.padding import InputPadder
@@ -87,7 +93,8 @@ class StereoNetwork(nn.Module):
 
     @property
     def volume_scale(self) -> float:
-        """Pixels of the pair per volume level and per volume pixel: the stride, over the input scale."""
+        """Pixels of the pair per volume level and per volume pixel: the stride, over the input scale (the one a run
+        uses where a disparity budget may keep the pair at its size: `Prediction.volume_scale`)."""
         return self.config.stride / self.config.input_scale
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
@@ -131,7 +138,8 @@ class StereoNetwork(nn.Module):
         """left: B,3,H,W float 0..255; right: B,3,h,w as given (smaller/grey allowed) -> Prediction at H,W.
 
         With config `input_scale` s != 1 the network runs on both views resized by s and answers at H,W in the
-        pair's pixels (ivf.models.input_scale)."""
+        pair's pixels (ivf.models.input_scale); with `scale_budget_px` too, only where `run_scale` allows it
+        (`Prediction.input_scale` says which)."""
         iters = self.default_iters if iters is None else int(iters)
         if iters < 1:
             raise UserError("iters must be >= 1")
@@ -139,12 +147,26 @@ class StereoNetwork(nn.Module):
             self._warned_random = True
             warnings.warn(f"{self.name} runs with random weights: its disparity is meaningless "
                           "(load a checkpoint, or the shipped weights with ivf.models.load)", stacklevel=2)
-        scale = self.config.input_scale
+        scale = self.run_scale(left, right, left_degraded, iters=iters)
         if scale == 1:
             return self._predict(left, right, iters=iters, trace=trace, left_degraded=left_degraded,
                                  on_iteration=on_iteration)
         return run_at_scale(self._predict, scale, left, right, left_degraded=left_degraded,
                             on_iteration=on_iteration, iters=iters, trace=trace)
+
+    @torch.no_grad()
+    def run_scale(self, left: torch.Tensor, right: torch.Tensor, left_degraded: torch.Tensor | None = None, *,
+                  iters: int | None = None) -> float:
+        """The factor this pair runs at: config `input_scale` s, or 1 where `scale_budget_px` T > 0 and a coarse
+        pass (the network at COARSE_SCALE, `iters` iterations) finds s times the pair's 99th-percentile disparity
+        above T px (for a batch: its largest item's)."""
+        scale, budget = self.config.input_scale, self.config.scale_budget_px
+        if scale == 1 or budget <= 0:
+            return scale
+        iters = self.default_iters if iters is None else int(iters)
+        coarse = run_at_scale(self._predict, COARSE_SCALE, left, right, left_degraded=left_degraded,
+                              iters=iters, trace=False)
+        return budget_scale(scale, budget, coarse_disparity_px(coarse.disparity))
 
     def _predict(self, left: torch.Tensor, right: torch.Tensor, *, iters: int, trace: bool,
                  left_degraded: torch.Tensor | None,
@@ -178,11 +200,12 @@ class StereoNetwork(nn.Module):
         return pred
 
     @torch.no_grad()
-    def cost_volumes(self, left: torch.Tensor, right: torch.Tensor,
-                     left_degraded: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """Raw matching-cost logits {"cor"/"cat": B,D,h,w} on the padded 1/stride grid (no GRU iterations); with
-        config `input_scale` s, the grid of the views resized by s, as forward builds it (levels of volume_scale px)."""
-        scale = self.config.input_scale
+    def cost_volumes(self, left: torch.Tensor, right: torch.Tensor, left_degraded: torch.Tensor | None = None, *,
+                     scale: float | None = None) -> dict[str, torch.Tensor]:
+        """Raw matching-cost logits {"cor"/"cat": B,D,h,w} on the padded 1/stride grid (no GRU iterations) of the
+        views resized by `scale` (default: `run_scale` of this pair, as forward resizes it; give a run's
+        `Prediction.input_scale` to build its grid for other views of the same pair)."""
+        scale = self.run_scale(left, right, left_degraded) if scale is None else float(scale)
         if scale != 1:
             left, right, left_degraded = resize_views(left, right, left_degraded, scale)
         l, r, ld, _ = self._prepare(left, right, left_degraded)

@@ -98,3 +98,25 @@ def warm_start(model: torch.nn.Module, *state_dicts: dict[str, torch.Tensor]) ->
                 skipped.append(k)
     model.load_state_dict(new, strict=False)
     return {"loaded": loaded, "skipped": skipped}
+
+
+TEST_TIME_FIELDS = ("input_scale", "scale_budget_px", "valid_iters")  # config fields that change no weight
+
+
+def set_test_time(path: str | Path, out: str | Path | None = None, *, reason: str, **fields) -> dict:
+    """Write checkpoint `path` (to `out`, default in place, atomically) with test-time config fields changed.
+
+    Only TEST_TIME_FIELDS may change — the state dict is copied unchanged, tensor for tensor. `reason` (the rule
+    or command that chose them) and the fields go into meta["test_time"]. Returns the new config dict.
+    """
+    bad = sorted(set(fields) - set(TEST_TIME_FIELDS))
+    if bad:
+        raise UserError(f"{', '.join(bad)}: not a test-time setting (only {', '.join(TEST_TIME_FIELDS)} change no "
+                        "weight)")
+    obj = torch.load(Path(path), map_location="cpu", weights_only=True)
+    if not (isinstance(obj, dict) and isinstance(obj.get("config"), dict)):
+        raise UserError(f"{path} is not one of our checkpoints (no stored config): nothing to set")
+    obj["config"] = {**obj["config"], **fields}
+    obj["meta"] = {**(obj.get("meta") or {}), "test_time": {**fields, "reason": reason}}
+    atomic_torch_save(obj, out if out is not None else path)
+    return obj["config"]

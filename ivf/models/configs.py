@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields
 
 from ivf.errors import UserError
-from ivf.models.input_scale import check_input_scale
+from ivf.models.input_scale import check_input_scale, check_scale_budget
 
 
 @dataclass(frozen=True)
@@ -83,9 +83,11 @@ class NetworkConfig:
     valid_iters: int = 32
     refine: RefineConfig = field(default_factory=RefineConfig)
     input_scale: float = 1.0  # test time: run on the pair resized by this factor (ivf.models.input_scale)
+    scale_budget_px: float = 0.0  # > 0: input_scale only where it keeps the pair's coarse disparity within this
 
     def __post_init__(self):
         check_input_scale(self.input_scale)
+        check_scale_budget(self.scale_budget_px)
         if self.downsample not in (2, 3):
             raise UserError("downsample must be 2 (1/4) or 3 (1/8)")
         if not 1 <= len(self.hidden) <= 3:

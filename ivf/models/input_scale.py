@@ -5,6 +5,11 @@ and every disparity map of its `Prediction` is resized back to H,W and divided b
 left pixels as the model contract says. s < 1 trades sub-pixel precision for context and speed (a 700 px pair
 seen at a training-sized 350 px); s > 1 puts the model's grid on finer image pixels. The disparity a network can
 represent grows to max_disp / s.
+
+A disparity budget (config `scale_budget_px` T > 0) makes s conditional: a coarse pass at COARSE_SCALE estimates
+the pair's disparities, and s is used only where s times their 99th percentile stays within T px — an enlarged
+pair whose disparities would leave the network's range runs at its own size instead (`budget_scale`; decided on
+held-out synthetic pairs, README "Test-time input scale").
 """
 from __future__ import annotations
 
@@ -19,12 +24,33 @@ from ivf.errors import UserError
 from ivf.prediction import IterationRecord, Prediction
 
 MIN_SIDE = 32  # the smallest side a resized view may have
+COARSE_SCALE = 0.5  # the budget's coarse pass runs on the pair at this scale
+COARSE_QUANTILE = 0.99  # of its disparity map: the pair's "largest" disparity, robust to a few outliers
 
 
 def check_input_scale(scale: float) -> None:
     """A clear error for a scale that is not a finite factor in (0, 4]."""
     if not (isinstance(scale, (int, float)) and math.isfinite(scale) and 0 < scale <= 4):
         raise UserError(f"input_scale must be a factor in (0, 4] (1 = the pair's own size), got {scale!r}")
+
+
+def check_scale_budget(budget_px: float) -> None:
+    """A clear error for a budget that is not 0 (off) or a positive number of pixels."""
+    if not (isinstance(budget_px, (int, float)) and math.isfinite(budget_px) and budget_px >= 0):
+        raise UserError(f"scale_budget_px must be 0 (off) or a positive disparity in px, got {budget_px!r}")
+
+
+def coarse_disparity_px(disp: torch.Tensor) -> float:
+    """B,1,H,W disparity of the coarse pass (the pair's px) -> the largest per-item 99th percentile, px."""
+    flat = disp.detach().float().flatten(1)  # B,H·W
+    return float(torch.quantile(flat, COARSE_QUANTILE, dim=1).max())
+
+
+def budget_scale(scale: float, budget_px: float, coarse_px: float) -> float:
+    """`scale` when the pair's coarse disparity (px) times it stays within the budget, else 1 (budget 0: off)."""
+    if budget_px <= 0 or scale == 1 or scale * coarse_px <= budget_px:
+        return scale
+    return 1.0
 
 
 def scaled_size(hw: tuple[int, int], scale: float, min_side: int = MIN_SIDE) -> tuple[int, int]:
@@ -90,6 +116,7 @@ def prediction_back(pred: Prediction, hw: tuple[int, int], scale: float) -> Pred
         pred.trace = [record_back(r, hw, scale) for r in pred.trace]
     pred.volume_scale = pred.volume_scale / scale
     pred.volume_origin = (pred.volume_origin[0] / scale, pred.volume_origin[1] / scale)
+    pred.input_scale = pred.input_scale * scale
     return pred
 
 

@@ -121,7 +121,7 @@ class SGBMModel(nn.Module):
         confidence = torch.from_numpy(np.stack(confs))[:, None].to(left.device)  # B,1,H,W
         return Prediction(disparity=disparity, trace=[] if trace else None, volumes=None, confidence=confidence)
 
-    def cost_volumes(self, left, right, left_degraded=None) -> dict[str, torch.Tensor]:
+    def cost_volumes(self, left, right, left_degraded=None, *, scale=None) -> dict[str, torch.Tensor]:
         """{}: SGBM aggregates its costs inside OpenCV, so it has no volume to probe (the contract holds:
         callers get an empty dict, not an exception)."""
         return {}
