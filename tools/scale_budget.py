@@ -44,7 +44,7 @@ def load_p99(results: Path = RESULTS) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
-def coarse_p99(root: Path, networks=NETWORKS, results: Path = RESULTS, threads: int = 2) -> dict:
+def coarse_p99(root: Path, networks=NETWORKS, results: Path = RESULTS, threads: int = 2, factors=FACTORS) -> dict:
     """p for every set × network × scene × k missing from coarse_p99.json (written after each scene)."""
     import torch
 
@@ -52,11 +52,11 @@ def coarse_p99(root: Path, networks=NETWORKS, results: Path = RESULTS, threads: 
 
     torch.set_num_threads(threads)
     data = load_p99(results)
-    models, _ = build_models(list(networks), settings=[f"input_scale={COARSE}"])
+    models, _ = build_models(list(networks), settings=[f"input_scale={COARSE}", "scale_budget_px=0"])
     results.mkdir(parents=True, exist_ok=True)
     for name in SETS:
         for ref in list_scenes(root / name):
-            todo = [(m, f) for m in networks for f in FACTORS
+            todo = [(m, f) for m in networks for f in factors
                     if cell_key(ref.name, f) not in data.get(name, {}).get(m, {})]
             if not todo:
                 continue
@@ -140,7 +140,7 @@ def check(root: Path, scale_results: Path = SCALE_RESULTS) -> list[str]:
     name = next(iter(SETS))
     lines, bad = [], 0
     for s in (1.0, UP):
-        models, _ = build_models(["ivf"], settings=[] if s == 1 else [f"input_scale={s:g}"])
+        models, _ = build_models(["ivf"], settings=[f"input_scale={s:g}", "scale_budget_px=0"])
         rows = per_scene(name, s, scale_results)
         for ref in list_scenes(root / name)[:2]:
             scene = ref.load()
@@ -154,35 +154,109 @@ def check(root: Path, scale_results: Path = SCALE_RESULTS) -> list[str]:
     return lines
 
 
+K_FACTORS = (4.0, 6.0, 8.0)  # RULE_K.md: the factors beyond k = 1, 2
+K_CHOICES = (2.0, 4.0, 6.0, 8.0)
+
+
+def k_file(name: str, scale: float, results: Path = RESULTS) -> Path:
+    return results / f"{name}_s{scale:g}_k468.json"
+
+
+def run_k_evals(root: Path, networks, results: Path = RESULTS) -> None:
+    """`ivf eval` of the networks at S = 1 and 1.25 (no budget), k = 4, 6, 8, on both sets, unless written."""
+    import subprocess
+
+    for name in SETS:
+        for scale in (1.0, UP):
+            out = k_file(name, scale, results)
+            if out.exists():
+                continue
+            tmp = out.with_suffix(".json.tmp")
+            cmd = [sys.executable, "-m", "ivf.cli", "eval", "--data", str(root / name), "--models", ",".join(networks),
+                   "--set", f"input_scale={scale:g}", "--set", "scale_budget_px=0",
+                   "--factors", ",".join(f"{f:g}" for f in K_FACTORS), "--color", "gray", "--threads", "2",
+                   "--no-progress", "--json", str(tmp)]
+            print(" ".join(cmd[1:]), flush=True)
+            subprocess.run(cmd, check=True, cwd=REPO)
+            tmp.replace(out)
+
+
+def rows_of(path: Path) -> dict[tuple[str, str], dict]:
+    """{(model, cell key): result row} of an `ivf eval --json` file (grey rows)."""
+    rows = json.loads(path.read_text())["results"]
+    return {(r["model"], cell_key(r["scene"], r["factor"])): r for r in rows if r["color"] == "gray"}
+
+
+def k_verdict(p99: dict, adopted: dict[str, float], results: Path = RESULTS) -> dict[str, dict]:
+    """Per adopting network {name: T*}: S = 1's and the policy's mean EPE (two sets) at each k of K_FACTORS, and
+    K (RULE_K.md). Empty when the k = 4, 6, 8 results are not there."""
+    if not all(k_file(n, s, results).exists() for n in SETS for s in (1.0, UP)):
+        return {}
+    rows = {(n, s): rows_of(k_file(n, s, results)) for n in SETS for s in (1.0, UP)}
+    out = {}
+    for m, budget in adopted.items():
+        by_k = {}
+        for f in K_FACTORS:
+            s1, pol = [], []
+            for n in SETS:
+                keys = sorted(k for (mm, k) in rows[(n, 1.0)] if mm == m and k.endswith(f"|k={f:g}"))
+                s1.append(np.mean([rows[(n, 1.0)][(m, k)]["epe"] for k in keys]))
+                pol.append(np.mean([rows[(n, UP if UP * p99[n][m][k] <= budget else 1.0)][(m, k)]["epe"]
+                                    for k in keys]))
+            by_k[f] = {"S=1": float(np.mean(s1)), "policy": float(np.mean(pol))}
+        top = 2.0
+        for f in K_FACTORS:
+            if by_k[f]["policy"] > by_k[f]["S=1"]:
+                break
+            top = f
+        out[m] = {"by_k": by_k, "K": top}
+    return out
+
+
+def k_report(kv: dict) -> str:
+    lines = ["mean EPE over the two sets (px): S = 1 / the budgeted policy",
+             "| network | " + " | ".join(f"k={f:g}" for f in K_FACTORS) + " | K |", "|---" * (len(K_FACTORS) + 2) + "|"]
+    for m, r in kv.items():
+        cells = [f"{r['by_k'][f]['S=1']:.3f} / {r['by_k'][f]['policy']:.3f}" for f in K_FACTORS]
+        lines.append(f"| {m} | " + " | ".join(cells) + f" | {r['K']:g} |")
+    return "\n".join(lines)
+
+
 CARD_NOTE = """
 ## Test-time scale (set {date} by tools/scale_budget.py, docs/results/scale_budget/RULE.md)
 
 This file's stored config runs the network at `input_scale` {up:g} within a `scale_budget_px` of {t:g}: a coarse
 pass at half size estimates the pair's 99th-percentile disparity p, and the pair is enlarged by {up:g} only where
 {up:g}·p <= {t:g} px, else it runs at its own size. Adopted on the held-out synthetic sets (mean of four EPE cells
-{epe:.3f} px against {epe1:.3f} at S = 1; bad-2 {bad2:.2f} against {bad21:.2f} %). The weights are unchanged; the
-tables above were measured at S = 1 (`--set input_scale=1` reproduces them).
+{epe:.3f} px against {epe1:.3f} at S = 1; bad-2 {bad2:.2f} against {bad21:.2f} %).{k_text} The weights are unchanged;
+the tables above were measured at S = 1 (`--set input_scale=1` reproduces them).
 """
+K_TEXT = (" It applies only where the right view is at most {k:g} times narrower than the left (`scale_max_factor`,"
+          " docs/results/scale_budget/RULE_K.md); above that the pair runs at its own size.")
 
 
-def ship(dest: Path, p99: dict, date: str, scale_results: Path = SCALE_RESULTS) -> list[str]:
+def ship(dest: Path, p99: dict, date: str, scale_results: Path = SCALE_RESULTS, results: Path = RESULTS) -> list[str]:
     """Write the adopted policies into dest's checkpoints and cards; the names of the networks changed."""
     from ivf.models import checkpoint_stem
     from ivf.models.checkpoint import set_test_time
 
     changed = []
-    for m, r in verdict(p99, scale_results).items():
+    v = verdict(p99, scale_results)
+    kv = k_verdict(p99, {m: r["best"] for m, r in v.items() if r["adopt"]}, results)
+    for m, r in v.items():
         if not r["adopt"]:
             continue
         stem = f"{checkpoint_stem(m)}_small"
-        set_test_time(dest / f"{stem}.pt", input_scale=UP, scale_budget_px=r["best"],
-                      reason="tools/scale_budget.py (docs/results/scale_budget/RULE.md)")
+        extra = {"scale_max_factor": kv[m]["K"]} if m in kv else {}
+        set_test_time(dest / f"{stem}.pt", input_scale=UP, scale_budget_px=r["best"], **extra,
+                      reason="tools/scale_budget.py (docs/results/scale_budget/RULE.md, RULE_K.md)")
         b, s1 = r["rows"][f"T={r['best']:g}"], r["rows"]["S=1"]
         card = dest / f"{stem}.md"
         text = card.read_text() if card.exists() else ""
-        if "## Test-time scale" not in text:
-            card.write_text(text.rstrip("\n") + "\n" + CARD_NOTE.format(date=date, up=UP, t=r["best"], epe=b["epe"],
-                            epe1=s1["epe"], bad2=b["bad2"], bad21=s1["bad2"]))
+        text = text.split("\n## Test-time scale")[0]  # a note written before is replaced
+        k_text = K_TEXT.format(k=kv[m]["K"]) if m in kv else ""
+        card.write_text(text.rstrip("\n") + "\n" + CARD_NOTE.format(date=date, up=UP, t=r["best"], epe=b["epe"],
+                        epe1=s1["epe"], bad2=b["bad2"], bad21=s1["bad2"], k_text=k_text))
         changed.append(m)
     return changed
 
@@ -194,6 +268,8 @@ def main(argv=None) -> int:
     ap.add_argument("--report", action="store_true", help="print the table and verdict from committed files")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--ship", type=Path, metavar="DIR", help="write the adopted policies into DIR's checkpoints")
+    ap.add_argument("--k-cover", action="store_true",
+                    help="RULE_K.md: also evaluate k = 4, 6, 8 (with --root) and report the largest factor K")
     args = ap.parse_args(argv)
     if not args.report and args.root is None:
         ap.error("give --root RUNS (or --report)")
@@ -201,10 +277,17 @@ def main(argv=None) -> int:
         if args.check:
             print("\n".join(check(args.root)))
         coarse_p99(args.root, threads=args.threads)
+        if args.k_cover:
+            adopters = [m for m, r in verdict(load_p99()).items() if r["adopt"]]
+            run_k_evals(args.root, adopters)
+            coarse_p99(args.root, adopters, threads=args.threads, factors=K_FACTORS)
     p99 = load_p99()
     if not p99:
         raise SystemExit(f"scale_budget: no {RESULTS / P99_FILE}; run with --root RUNS first")
     print(report(p99))
+    if args.k_cover:
+        v = verdict(p99)
+        print(k_report(k_verdict(p99, {m: r["best"] for m, r in v.items() if r["adopt"]})))
     if args.ship is not None:
         import datetime
 

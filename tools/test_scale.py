@@ -56,7 +56,8 @@ def run_missing(root: Path, scales, models, results: Path = RESULTS) -> None:
                 continue
             tmp = out.with_suffix(".json.tmp")
             cmd = [sys.executable, "-m", "ivf.cli", "eval", "--data", str(data), "--models", ",".join(models),
-                   "--set", f"input_scale={scale:g}", "--set", f"sgbm:input_scale={scale:g}",
+                   "--set", f"input_scale={scale:g}", "--set", "scale_budget_px=0",  # exactly S, no budget
+                   "--set", f"sgbm:input_scale={scale:g}",
                    "--factors", ",".join(f"{f:g}" for f in FACTORS), "--color", "gray", "--threads", "2",
                    "--no-progress", "--json", str(tmp)]
             print(" ".join(cmd[1:]), flush=True)

@@ -157,12 +157,15 @@ class StereoNetwork(nn.Module):
     @torch.no_grad()
     def run_scale(self, left: torch.Tensor, right: torch.Tensor, left_degraded: torch.Tensor | None = None, *,
                   iters: int | None = None) -> float:
-        """The factor this pair runs at: config `input_scale` s, or 1 where `scale_budget_px` T > 0 and a coarse
+        """The factor this pair runs at: config `input_scale` s, or 1 where `scale_budget_px` T > 0 and either the
+        right view is more than `scale_max_factor` times narrower than the left (when that is set) or a coarse
         pass (the network at COARSE_SCALE, `iters` iterations) finds s times the pair's 99th-percentile disparity
         above T px (for a batch: its largest item's)."""
-        scale, budget = self.config.input_scale, self.config.scale_budget_px
+        scale, budget, max_k = self.config.input_scale, self.config.scale_budget_px, self.config.scale_max_factor
         if scale == 1 or budget <= 0:
             return scale
+        if max_k > 0 and left.shape[-1] > max_k * right.shape[-1] * (1 + 1e-6):  # k = W / w_r above K
+            return 1.0
         iters = self.default_iters if iters is None else int(iters)
         coarse = run_at_scale(self._predict, COARSE_SCALE, left, right, left_degraded=left_degraded,
                               iters=iters, trace=False)

@@ -4,6 +4,8 @@ Every iteration schedule (MC's radii and peak counts, IVF's phase switch) is a c
 """
 from __future__ import annotations
 
+import math
+
 from dataclasses import asdict, dataclass, field, fields
 
 from ivf.errors import UserError
@@ -84,10 +86,14 @@ class NetworkConfig:
     refine: RefineConfig = field(default_factory=RefineConfig)
     input_scale: float = 1.0  # test time: run on the pair resized by this factor (ivf.models.input_scale)
     scale_budget_px: float = 0.0  # > 0: input_scale only where it keeps the pair's coarse disparity within this
+    scale_max_factor: float = 0.0  # > 0: with a budget, input_scale only where the right view is at most this
+    #                                many times narrower than the left (k); above it the pair runs at its size
 
     def __post_init__(self):
         check_input_scale(self.input_scale)
         check_scale_budget(self.scale_budget_px)
+        if not (math.isfinite(self.scale_max_factor) and self.scale_max_factor >= 0):
+            raise UserError(f"scale_max_factor must be 0 (every k) or a factor k >= 1, got {self.scale_max_factor!r}")
         if self.downsample not in (2, 3):
             raise UserError("downsample must be 2 (1/4) or 3 (1/8)")
         if not 1 <= len(self.hidden) <= 3:
