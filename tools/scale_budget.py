@@ -178,7 +178,20 @@ def run_k_evals(root: Path, networks, results: Path = RESULTS) -> None:
                    "--no-progress", "--json", str(tmp)]
             print(" ".join(cmd[1:]), flush=True)
             subprocess.run(cmd, check=True, cwd=REPO)
+            compact(tmp)
             tmp.replace(out)
+
+
+PER_SCENE_CURVES = ("sparsification", "oracle")  # 10-point curves per row: not needed for the verdict, 2/3 of the size
+
+
+def compact(path: Path) -> None:
+    """Drop the per-scene confidence curves from an `ivf eval --json` file (its summary keeps the mean AUSE)."""
+    data = json.loads(path.read_text())
+    for row in data["results"]:
+        for key in PER_SCENE_CURVES:
+            row.pop(key, None)
+    path.write_text(json.dumps(data, indent=1, allow_nan=False) + "\n")
 
 
 def rows_of(path: Path) -> dict[tuple[str, str], dict]:
