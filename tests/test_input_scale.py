@@ -140,3 +140,20 @@ def test_without_a_budget_no_coarse_pass_runs(monkeypatch):
     left, right, _ = pair(h=64, w=96)
     monkeypatch.setattr(model, "_predict", lambda *a, **k: pytest.fail("no pass may run"))
     assert model.run_scale(left, right) == 1.25
+
+
+@pytest.mark.parametrize("factor, coarse", [(1.0, True), (2.0, True), (4.0, False)])
+def test_the_budget_applies_only_up_to_its_largest_factor(monkeypatch, factor, coarse):
+    """scale_max_factor K = 2: a right view K times narrower (an odd width, rounded) still gets the coarse pass and
+    the scale; one 4 times narrower runs at its own size without a pass."""
+    from ivf.degradation import low_res_size
+
+    model = tiny("ivf", input_scale=1.25, scale_budget_px=64.0, scale_max_factor=2.0).eval()
+    left, right, _ = pair(h=64, w=97)
+    h, w = low_res_size((64, 97), factor)
+    right = torch.nn.functional.interpolate(right, size=(h, w), mode="bilinear", align_corners=False)
+    calls = []
+    monkeypatch.setattr(model, "_predict", lambda l, r, **k: calls.append(1) or Prediction(
+        disparity=torch.full((1, 1, *l.shape[-2:]), 2.0)))
+    assert model.run_scale(left, right) == (1.25 if coarse else 1.0)
+    assert calls == ([1] if coarse else [])

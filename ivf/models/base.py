@@ -9,6 +9,7 @@ from typing import Callable
 import torch
 import torch.nn as nn
 
+from ivf.degradation import low_res_size
 from ivf.errors import UserError
 from ivf.models.branches import normalize
 from ivf.models.input_scale import (
@@ -164,8 +165,8 @@ class StereoNetwork(nn.Module):
         scale, budget, max_k = self.config.input_scale, self.config.scale_budget_px, self.config.scale_max_factor
         if scale == 1 or budget <= 0:
             return scale
-        if max_k > 0 and left.shape[-1] > max_k * right.shape[-1] * (1 + 1e-6):  # k = W / w_r above K
-            return 1.0
+        if max_k > 0 and right.shape[-1] < low_res_size(tuple(left.shape[-2:]), max_k)[1]:  # narrower than k = K
+            return 1.0  # (sizes rounded as ivf.degradation rounds them: an odd W at k = K is still K)
         iters = self.default_iters if iters is None else int(iters)
         coarse = run_at_scale(self._predict, COARSE_SCALE, left, right, left_degraded=left_degraded,
                               iters=iters, trace=False)

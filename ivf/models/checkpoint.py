@@ -100,7 +100,8 @@ def warm_start(model: torch.nn.Module, *state_dicts: dict[str, torch.Tensor]) ->
     return {"loaded": loaded, "skipped": skipped}
 
 
-TEST_TIME_FIELDS = ("input_scale", "scale_budget_px", "scale_max_factor", "valid_iters")  # config fields that change no weight
+# config fields that change no weight
+TEST_TIME_FIELDS = ("input_scale", "scale_budget_px", "scale_max_factor", "valid_iters")
 
 
 def set_test_time(path: str | Path, out: str | Path | None = None, *, reason: str, **fields) -> dict:

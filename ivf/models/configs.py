@@ -5,7 +5,6 @@ Every iteration schedule (MC's radii and peak counts, IVF's phase switch) is a c
 from __future__ import annotations
 
 import math
-
 from dataclasses import asdict, dataclass, field, fields
 
 from ivf.errors import UserError
