@@ -74,3 +74,23 @@ def test_the_commands_are_kept_beside_the_results(tmp_path):
     final_eval.record_commands(path, first)
     final_eval.record_commands(path, {**first, "b.json": "ivf eval X"})
     assert json.loads(path.read_text()) == {"real_scenes.json": "ivf eval --data D", "b.json": "ivf eval X"}
+
+
+def test_the_shipped_table_takes_the_budget_rows_only_up_to_each_models_largest_factor(tmp_path):
+    from shipped_table import budget_factors, compose
+
+    def row(model, factor, epe):
+        return {"model": model, "factor": factor, "color": "gray", "epe": epe, "bad2": 1.0, "median": 0.5}
+
+    plain = [row(m, f, 10.0) for m in ("ivf", "mc", "sgbm") for f in (1.0, 4.0, 8.0)]
+    budget = [row(m, f, 1.0) for m in ("ivf", "mc") for f in (1.0, 4.0, 8.0)]
+    rows, sources = compose(plain, budget, {"ivf": 4.0, "mc": 0.0})
+    epe = {(r["model"], r["factor"]): r["epe"] for r in rows}
+    assert epe == {("ivf", 1.0): 1.0, ("ivf", 4.0): 1.0, ("ivf", 8.0): 10.0,  # K = 4: plain above it
+                   ("mc", 1.0): 1.0, ("mc", 4.0): 1.0, ("mc", 8.0): 1.0,  # K = 0: every k
+                   ("sgbm", 1.0): 10.0, ("sgbm", 4.0): 10.0, ("sgbm", 8.0): 10.0}
+    assert sources[0] == "ivf: k=1 budget, k=4 budget, k=8 plain"
+    for name, cfg in (("plain", {"input_scale": 1.0}), ("budget", {"input_scale": 1.25, "scale_budget_px": 96.0,
+                                                                    "scale_max_factor": 4.0})):
+        torch.save({"config": cfg}, tmp_path / f"{name}.pt")
+    assert budget_factors(tmp_path / "plain.pt") is None and budget_factors(tmp_path / "budget.pt") == (96.0, 4.0)
