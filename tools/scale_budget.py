@@ -242,7 +242,8 @@ This file's stored config runs the network at `input_scale` {up:g} within a `sca
 pass at half size estimates the pair's 99th-percentile disparity p, and the pair is enlarged by {up:g} only where
 {up:g}·p <= {t:g} px, else it runs at its own size. Adopted on the held-out synthetic sets (mean of four EPE cells
 {epe:.3f} px against {epe1:.3f} at S = 1; bad-2 {bad2:.2f} against {bad21:.2f} %).{k_text} The weights are unchanged;
-the tables above were measured at S = 1 (`--set input_scale=1` reproduces them).
+the tables above were measured at S = 1 (`--set input_scale=1` reproduces them); the shipped configuration's
+real-scene tables are README "The finished networks on the shared scenes" (`python tools/shipped_table.py`).
 """
 K_TEXT = (" It applies only where the right view is at most {k:g} times narrower than the left (`scale_max_factor`,"
           " docs/results/scale_budget/RULE_K.md); above that the pair runs at its own size.")
