@@ -679,8 +679,8 @@ def test_scale_budget_enlarges_only_where_the_coarse_disparity_leaves_room(tmp_p
     for name in sb.SETS:
         for s in (1.0, sb.UP):
             sb.score_file(name, s, tmp_path).write_text(json.dumps({"results": rows(s), "summary": []}))
-    p99 = {name: {m: {sb.cell_key(sc, f): d for sc, d in (("a", 40.0), ("b", 150.0)) for f in sb.FACTORS}
-                  for m in sb.NETWORKS} for name in sb.SETS}
+    p99 = {name: {m: {sb.cell_key(sc, f): d for sc, d in (("a", 40.0), ("b", 150.0))
+                      for f in sb.FACTORS + sb.K_FACTORS} for m in sb.NETWORKS} for name in sb.SETS}
     base = sb.policy_cells(p99, None, tmp_path)["ivf"]
     assert all(c["epe"] == 2.5 and c["up"] == 0 for c in base.values())
     small = sb.policy_cells(p99, 64.0, tmp_path)["ivf"]  # 1.25 · 40 = 50 <= 64: only "a" is enlarged
@@ -702,10 +702,24 @@ def test_scale_budget_enlarges_only_where_the_coarse_disparity_leaves_room(tmp_p
         stem = "mca" if m == "mc+a" else m
         save_checkpoint(dest / f"{stem}_small.pt", tiny(m))
         (dest / f"{stem}_small.md").write_text(f"# {m}\n")
-    assert sb.ship(dest, p99, "2026-12-24", tmp_path) == list(sb.NETWORKS)
+    assert sb.k_verdict(p99, {"ivf": 64.0}, tmp_path) == {}  # no k = 4, 6, 8 results yet: no K
+    assert sb.ship(dest, p99, "2026-12-24", tmp_path, tmp_path) == list(sb.NETWORKS)
     model = load("mc+a", checkpoint=dest / "mca_small.pt")
     assert model.config.input_scale == 1.25 and model.config.scale_budget_px == 64.0
+    assert model.config.scale_max_factor == 0  # every k
     card = (dest / "mca_small.md").read_text()
     assert "## Test-time scale" in card and "within a `scale_budget_px` of 64" in card
-    sb.ship(dest, p99, "2026-12-24", tmp_path)
-    assert (dest / "mca_small.md").read_text().count("## Test-time scale") == 1  # once
+
+    # RULE_K.md: the enlarged small-disparity scene gains at k = 4 and loses at k = 6, 8, so K = 4
+    for name in sb.SETS:
+        for s in (1.0, sb.UP):
+            k_rows = [{"model": m, "scene": sc, "factor": f, "color": "gray",
+                       "epe": 2.0 if s == 1 or sc == "b" else (1.0 if f == 4 else 3.0)}
+                      for m in sb.NETWORKS for f in sb.K_FACTORS for sc in ("a", "b")]
+            sb.k_file(name, s, tmp_path).write_text(json.dumps({"results": k_rows, "summary": []}))
+    kv = sb.k_verdict(p99, {"ivf": 64.0}, tmp_path)["ivf"]
+    assert kv["K"] == 4.0 and kv["by_k"][4.0] == {"S=1": 2.0, "policy": 1.5} and kv["by_k"][6.0]["policy"] == 2.5
+    sb.ship(dest, p99, "2026-12-24", tmp_path, tmp_path)
+    assert load("mc+a", checkpoint=dest / "mca_small.pt").config.scale_max_factor == 4.0
+    card = (dest / "mca_small.md").read_text()
+    assert card.count("## Test-time scale") == 1 and "at most 4 times narrower" in card  # replaced, once
