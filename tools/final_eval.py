@@ -105,6 +105,14 @@ def verdict(summary: list[dict]) -> tuple[bool, list[str]]:
     return met, lines
 
 
+def print_report(summary: list[dict]) -> None:
+    """The three tables (METRICS) and the goal's verdict, as printed after the measurement."""
+    for key, title in METRICS:
+        print("\n" + table(summary, key, title))
+    met, lines = verdict(summary)
+    print("\n" + "\n".join(lines) + f"\ngoal {'met' if met else 'NOT met'}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", default="../shared/data/stereo")
@@ -131,11 +139,7 @@ def main() -> int:
         subprocess.run([sys.executable, "-m", "ivf.cli", *cmd[1:]], check=True)
         commands[out.name] = " ".join(cmd)
         record_commands(args.out / COMMANDS, commands)
-    summary = merged_summary(main_json, sym_json)
-    for key, title in METRICS:
-        print("\n" + table(summary, key, title))
-    met, lines = verdict(summary)
-    print("\n" + "\n".join(lines) + f"\ngoal {'met' if met else 'NOT met'}")
+    print_report(merged_summary(main_json, sym_json))
     return 0
 
 

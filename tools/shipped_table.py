@@ -11,8 +11,8 @@ K = `scale_max_factor`). Above K the shipped config runs the pair at its own siz
 (ivf.models.base.StereoNetwork.run_scale), which is exactly --plain's configuration. So each cell is --budget's
 row where the checkpoint's config applies the budget at that k and --plain's row elsewhere; SGBM comes from
 --plain, igev from docs/results/final (its shipped weights are the 30,000-step ones: --plain holds its refine
-stage, which was not promoted). Prints mean EPE, median and bad-2 tables (final_eval.table), where each cell
-came from, and issue 14's verdict (final_eval.verdict).
+stage, which was not promoted). Prints where each cell came from, then mean EPE, median and bad-2 tables and
+issue 14's verdict (final_eval.print_report).
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ import json
 import sys
 from pathlib import Path
 
-from final_eval import METRICS, table, verdict
+from final_eval import print_report
 
 
 def budget_factors(checkpoint: Path) -> tuple[float, float] | None:
@@ -77,10 +77,7 @@ def main() -> int:
                   f"{'every k' if found[1] == 0 else f'k <= {found[1]:g}'}")
     rows, sources = compose(plain, budget, limits)
     print("cells: " + "; ".join(sources))
-    for key, title in METRICS:
-        print("\n" + table(rows, key, title))
-    met, lines = verdict(rows)
-    print("\n" + "\n".join(lines) + f"\ngoal {'met' if met else 'NOT met'}")
+    print_report(rows)
     return 0
 
 
