@@ -92,5 +92,5 @@ def test_the_shipped_table_takes_the_budget_rows_only_up_to_each_models_largest_
     assert sources[0] == "ivf: k=1 budget, k=4 budget, k=8 plain"
     for name, cfg in (("plain", {"input_scale": 1.0}), ("budget", {"input_scale": 1.25, "scale_budget_px": 96.0,
                                                                     "scale_max_factor": 4.0})):
-        torch.save({"config": cfg}, tmp_path / f"{name}.pt")
+        torch.save({"config": cfg, "state_dict": {}}, tmp_path / f"{name}.pt")
     assert budget_factors(tmp_path / "plain.pt") is None and budget_factors(tmp_path / "budget.pt") == (96.0, 4.0)

@@ -26,10 +26,11 @@ from final_eval import print_report
 
 def budget_factors(checkpoint: Path) -> tuple[float, float] | None:
     """(budget px, K; 0 = every k) of a checkpoint whose stored config has a scale budget, else None."""
-    import torch
+    from ivf.models.checkpoint import read_checkpoint
+    from ivf.models.input_scale import budget_on
 
-    cfg = torch.load(checkpoint, map_location="cpu", weights_only=True)["config"]
-    if cfg.get("input_scale", 1) == 1 or cfg.get("scale_budget_px", 0) <= 0:
+    cfg = read_checkpoint(checkpoint).config or {}
+    if not budget_on(cfg.get("input_scale", 1.0), cfg.get("scale_budget_px", 0.0)):
         return None
     return float(cfg["scale_budget_px"]), float(cfg.get("scale_max_factor", 0))
 

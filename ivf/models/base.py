@@ -14,6 +14,7 @@ from ivf.errors import UserError
 from ivf.models.branches import normalize
 from ivf.models.input_scale import (
     COARSE_SCALE,
+    budget_on,
     budget_scale,
     coarse_disparity_px,
     resize_views,
@@ -163,7 +164,7 @@ class StereoNetwork(nn.Module):
         pass (the network at COARSE_SCALE, `iters` iterations) finds s times the pair's 99th-percentile disparity
         above T px (for a batch: its largest item's)."""
         scale, budget, max_k = self.config.input_scale, self.config.scale_budget_px, self.config.scale_max_factor
-        if scale == 1 or budget <= 0:
+        if not budget_on(scale, budget):
             return scale
         if max_k > 0 and right.shape[-1] < low_res_size(tuple(left.shape[-2:]), max_k)[1]:  # narrower than k = K
             return 1.0  # (sizes rounded as ivf.degradation rounds them: an odd W at k = K is still K)

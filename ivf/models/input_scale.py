@@ -46,9 +46,14 @@ def coarse_disparity_px(disp: torch.Tensor) -> float:
     return float(torch.quantile(flat, COARSE_QUANTILE, dim=1).max())
 
 
+def budget_on(scale: float, budget_px: float) -> bool:
+    """Whether a config's `input_scale` is conditional on a disparity budget (a coarse pass decides it)."""
+    return scale != 1 and budget_px > 0
+
+
 def budget_scale(scale: float, budget_px: float, coarse_px: float) -> float:
     """`scale` when the pair's coarse disparity (px) times it stays within the budget, else 1 (budget 0: off)."""
-    if budget_px <= 0 or scale == 1 or scale * coarse_px <= budget_px:
+    if not budget_on(scale, budget_px) or scale * coarse_px <= budget_px:
         return scale
     return 1.0
 
