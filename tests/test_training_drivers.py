@@ -160,6 +160,34 @@ def test_train_recipe2_switches_every_run_s_data_at_the_same_step_and_until_stop
     assert tr2.main() == 0 and [c["steps"] for c in calls] == [4000]  # the switch not reached: one phase
 
 
+def test_a_run_with_its_own_schedule_trains_to_its_end_and_never_beside_another_schedule(tmp_path, monkeypatch):
+    import train_recipe2 as tr2
+
+    assert tr2.schedule_of(["ivf", "igev"]) == 30000 and tr2.schedule_of(["ivf_40k"]) == 40000
+    assert tr2.schedule_of(["ivf_40k"], 40000) == 40000
+    for names, steps in ((["ivf", "ivf_40k"], None), (["ivf_40k"], 30000)):
+        try:
+            tr2.schedule_of(names, steps)
+        except ValueError as exc:
+            assert "different schedules" in str(exc) and "ivf_40k 40,000" in str(exc)
+        else:
+            raise AssertionError(f"{names} with --steps {steps} were not refused")
+    calls: list[dict] = []
+    monkeypatch.setattr(tr2.subprocess, "run", lambda cmd, *a, **k: subprocess.CompletedProcess(cmd, 0))
+    monkeypatch.setattr(tr2, "evaluate_milestones", lambda *a, **k: None)
+    monkeypatch.setattr(tr2, "train_round_robin", lambda runs, steps, *a, **kw: calls.append({"steps": steps, **kw})
+                        or 0)
+    monkeypatch.setattr(sys, "argv", ["train_recipe2.py", "--root", str(tmp_path), "--models", "ivf_40k",
+                                      "--continue-from", ""])
+    assert tr2.main() == 0
+    (call,) = calls
+    shared = call["recipe_of"](call["steps"])
+    assert call["steps"] == 40000 and shared[shared.index("--steps") + 1] == "40000"
+    assert shared[shared.index("--keep-at") + 1].split(",")[-1] == "40000"  # milestones to the schedule's end
+    assert call["run_args"]["ivf_40k"][:4] == tr2.RUNS["ivf"]  # the ivf run's own options, only the schedule longer
+    assert tr2.milestone_file("ivf_40k") == "ivf_40k/ivf_small.pt"
+
+
 def test_an_option_switch_trains_the_branch_on_the_long_run_s_own_data_with_the_option_added(tmp_path, monkeypatch):
     import data_switch_trial as dst
 

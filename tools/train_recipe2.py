@@ -3,15 +3,16 @@
     .venv/bin/python tools/train_recipe2.py --root RUNS [--steps 30000] [--chunk 2000] [--models ...] [--until STEP]
         [--stop-by HH:MM]
 
-Six runs, one recipe, the same data in the same order: `ivf`, `igev`, `mc`, `mc+a` (MC-Stereo trained on its
-own inputs I_L', I_R up), `igev_sym` (IGEV trained without the right-view degradation: the paper's
-protocol for its baselines) and `igev_q` (IGEV on the 1/4 grid, from 2026-12-24: does a finer grid trained from
-scratch lift precision?). What the recipe ablation (tools/recipe_ablation.py, README "Recipe ablations")
-chose on held-out synthetic scenes only is in RECIPE / RUNS below. Round 2 (2,000 steps, README "Recipe
-ablations"): BatchNorm frozen at identity beat trained BatchNorm (mean held-out EPE 6.90 vs 7.21 px), so it
-stays frozen as in tools/train_small_models.py; a peak learning rate of 4e-4 beat 2e-4 (6.36 vs 6.90 px); IVF
-small keeps its own ConvNeXt-atto correlation extractor (round 1: 7.90 vs 7.95 px with the shared trunk); the
-realistic half of the data did not help (round 1: 8.10 px) and stays out.
+Seven runs, one recipe, the same data in the same order: `ivf`, `igev`, `mc`, `mc+a` (MC-Stereo trained on its own
+inputs I_L', I_R up), `igev_sym` (IGEV trained without the right-view degradation: the paper's protocol for its
+baselines), `igev_q` (IGEV on the 1/4 grid, from 2026-12-24: does a finer grid trained from scratch lift precision?
+Dropped at 10,000 by its rule) and `ivf_40k` (from 2026-12-25: ivf branched at its step 20,000 onto a 40,000-step
+schedule, SCHEDULES: does a longer schedule help?). What the recipe ablation (tools/recipe_ablation.py, README
+"Recipe ablations") chose on held-out synthetic scenes only is in RECIPE / RUNS below. Round 2 (2,000 steps, README
+"Recipe ablations"): BatchNorm frozen at identity beat trained BatchNorm (mean held-out EPE 6.90 vs 7.21 px), so it
+stays frozen as in tools/train_small_models.py; a peak learning rate of 4e-4 beat 2e-4 (6.36 vs 6.90 px); IVF small
+keeps its own ConvNeXt-atto correlation extractor (round 1: 7.90 vs 7.95 px with the shared trunk); the realistic
+half of the data did not help (round 1: 8.10 px) and stays out.
 
 The runs advance one milestone (MILESTONE steps) at a time in turn, so each milestone lands within one
 session and its fp16 weights can be committed (tools/ship_checkpoints.py --dest assets/checkpoints/milestones).
@@ -62,7 +63,12 @@ RUNS = {
     # the 1/4 grid trained from scratch (README "The long like-for-like runs": decided at step 10,000 against igev's
     # curve); GRUs, volumes and the U-Net's output at 1/4, the U-Net on the full view
     "igev_q": ["--model", "igev", "--set", "downsample=2", "--set", "concat.backbone_scale=1"],
+    # ivf on a longer schedule (README "Recipe ablations"): the ivf run's committed step-20,000 weights continued
+    # on a 40,000-step OneCycle schedule (SCHEDULES), decided at its end against ivf's step 30,000
+    "ivf_40k": ["--model", "ivf", "--set", "corr.backbone=convnext_atto"],
 }
+# runs whose OneCycle schedule is not --steps long; such a run trains only beside runs of the same schedule
+SCHEDULES = {"ivf_40k": 40000}
 # The runs' data by step ({root} = RUNS): from each start step on, every run reads that --data, so the five runs
 # switch at the same step and stay like for like. One phase so far: both data-switch trials (tools/data_switch_trial.py,
 # README "Where the errors lie") lost against the unchanged run, half the samples on near-surface scenes from igev's
@@ -114,6 +120,17 @@ def ship_command(run: str, root: Path, dest: Path = MILESTONES) -> list[str]:
             "--dest", str(dest / Path(milestone_file(run)).parent)]
 
 
+def schedule_of(names: list[str], steps: int | None = None) -> int:
+    """The one schedule length the chosen runs share: their SCHEDULES entry, else 30,000; `steps` (--steps) must
+    agree with a run's own. ValueError where they differ (a driver trains one schedule at a time)."""
+    own = {SCHEDULES.get(n, steps or 30000) for n in names}
+    if len(own) > 1 or (steps is not None and own != {steps}):
+        mixed = ", ".join(f"{n} {SCHEDULES.get(n, steps or 30000):,}" for n in names)
+        raise ValueError(f"--models: these runs have different schedules ({mixed} steps"
+                         f"{f', --steps {steps:,}' if steps else ''}); train each schedule in its own call")
+    return own.pop()
+
+
 def deadline(hhmm: str, now: datetime.datetime | None = None) -> float:
     """time.time() of the next HH:MM (local time) after `now`."""
     try:
@@ -146,14 +163,16 @@ def recipe(steps: int) -> list[str]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", required=True, type=Path, help="RUNS: corpora, held-out sets, recipe2/<run>_small")
-    ap.add_argument("--steps", type=int, default=30000)
+    ap.add_argument("--steps", type=int, default=None, help="the schedule's length (default 30,000, or the chosen "
+                    "runs' own: SCHEDULES)")
     ap.add_argument("--until", type=int, default=None, metavar="STEP",
                     help="stop when the chosen runs reach STEP (their schedule stays --steps long)")
     ap.add_argument("--chunk", type=int, default=MILESTONE, help="steps a run advances before the next one's turn")
     ap.add_argument("--stop-by", default=None, metavar="HH:MM",
                     help="stop the trainer at this local time and keep every trained run's latest weights")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--models", default=",".join(RUNS), help=f"comma-separated of {', '.join(RUNS)}")
+    ap.add_argument("--models", default=",".join(n for n in RUNS if n not in SCHEDULES),
+                    help=f"comma-separated of {', '.join(RUNS)} (default: the runs of the 30,000-step schedule)")
     ap.add_argument("--continue-from", default=str(MILESTONES), metavar="DIR",
                     help="committed milestones a run without a training state continues from (default "
                          "assets/checkpoints/milestones; '' to start such runs from scratch)")
@@ -161,6 +180,10 @@ def main() -> int:
     names = [n for n in args.models.split(",") if n]
     if any(n not in RUNS for n in names):
         ap.error(f"--models: choose from {', '.join(RUNS)}")
+    try:
+        args.steps = schedule_of(names, args.steps)
+    except ValueError as exc:
+        ap.error(str(exc))
     corpus = args.root / "corpus_235x304"
     sets = {"plain": args.root / "synthval_235x304", "real": args.root / "synthreal_235x304"}
     phases = [(start, spec.replace("{root}", str(args.root))) for start, spec in DATA_PHASES]
