@@ -41,7 +41,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from recipe_ablation import REAL_SYNTH
-from train_recipe2 import MILESTONES, RUNS, SCHEDULES, committed, data_at, milestone_file, recipe, ship_command
+from train_recipe2 import MILESTONES, RUNS, SCHEDULES, STEPS, committed, data_at, milestone_file, recipe, ship_command
 from train_small_models import CORPUS, RESULTS, SYNTH, checkpoint_step, evaluate_milestones, wait_until
 
 TOOLS = Path(__file__).resolve().parent
@@ -137,7 +137,7 @@ def main() -> int:
     ap.add_argument("--reserve", type=float, default=150,
                     help="seconds kept after training for the last step, the scores and the packing")
     ap.add_argument("--device", default="cuda")
-    ap.add_argument("--steps", type=int, default=30000,
+    ap.add_argument("--steps", type=int, default=STEPS,
                     help="the schedule of runs without their own (tools/train_recipe2.py SCHEDULES)")
     args = ap.parse_args()
     if args.take is not None:

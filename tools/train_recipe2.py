@@ -63,11 +63,12 @@ RUNS = {
     # the 1/4 grid trained from scratch (README "The long like-for-like runs": decided at step 10,000 against igev's
     # curve); GRUs, volumes and the U-Net's output at 1/4, the U-Net on the full view
     "igev_q": ["--model", "igev", "--set", "downsample=2", "--set", "concat.backbone_scale=1"],
-    # ivf on a longer schedule (README "Recipe ablations"): the ivf run's committed step-20,000 weights continued
-    # on a 40,000-step OneCycle schedule (SCHEDULES), decided at its end against ivf's step 30,000
-    "ivf_40k": ["--model", "ivf", "--set", "corr.backbone=convnext_atto"],
 }
-# runs whose OneCycle schedule is not --steps long; such a run trains only beside runs of the same schedule
+# ivf on a longer schedule (README "Recipe ablations"): the ivf run's committed step-20,000 weights continued on a
+# 40,000-step OneCycle schedule (SCHEDULES), decided at its end against ivf's step 30,000; ivf's options otherwise
+RUNS["ivf_40k"] = RUNS["ivf"]
+STEPS = 30000  # the long runs' schedule
+# runs whose OneCycle schedule is not STEPS long; such a run trains only beside runs of the same schedule
 SCHEDULES = {"ivf_40k": 40000}
 # The runs' data by step ({root} = RUNS): from each start step on, every run reads that --data, so the five runs
 # switch at the same step and stay like for like. One phase so far: both data-switch trials (tools/data_switch_trial.py,
@@ -121,14 +122,14 @@ def ship_command(run: str, root: Path, dest: Path = MILESTONES) -> list[str]:
 
 
 def schedule_of(names: list[str], steps: int | None = None) -> int:
-    """The one schedule length the chosen runs share: their SCHEDULES entry, else 30,000; `steps` (--steps) must
+    """The one schedule length the chosen runs share: their SCHEDULES entry, else STEPS; `steps` (--steps) must
     agree with a run's own. ValueError where they differ (a driver trains one schedule at a time)."""
-    own = {SCHEDULES.get(n, steps or 30000) for n in names}
-    if len(own) > 1 or (steps is not None and own != {steps}):
-        mixed = ", ".join(f"{n} {SCHEDULES.get(n, steps or 30000):,}" for n in names)
+    own = {n: SCHEDULES.get(n, steps or STEPS) for n in names}
+    if len(set(own.values())) > 1 or (steps is not None and set(own.values()) != {steps}):
+        mixed = ", ".join(f"{n} {s:,}" for n, s in own.items())
         raise ValueError(f"--models: these runs have different schedules ({mixed} steps"
                          f"{f', --steps {steps:,}' if steps else ''}); train each schedule in its own call")
-    return own.pop()
+    return next(iter(own.values()))
 
 
 def deadline(hhmm: str, now: datetime.datetime | None = None) -> float:
@@ -163,8 +164,8 @@ def recipe(steps: int) -> list[str]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", required=True, type=Path, help="RUNS: corpora, held-out sets, recipe2/<run>_small")
-    ap.add_argument("--steps", type=int, default=None, help="the schedule's length (default 30,000, or the chosen "
-                    "runs' own: SCHEDULES)")
+    ap.add_argument("--steps", type=int, default=None, help=f"the schedule's length (default {STEPS:,}, or the "
+                    "chosen runs' own: SCHEDULES)")
     ap.add_argument("--until", type=int, default=None, metavar="STEP",
                     help="stop when the chosen runs reach STEP (their schedule stays --steps long)")
     ap.add_argument("--chunk", type=int, default=MILESTONE, help="steps a run advances before the next one's turn")
@@ -172,7 +173,7 @@ def main() -> int:
                     help="stop the trainer at this local time and keep every trained run's latest weights")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--models", default=",".join(n for n in RUNS if n not in SCHEDULES),
-                    help=f"comma-separated of {', '.join(RUNS)} (default: the runs of the 30,000-step schedule)")
+                    help=f"comma-separated of {', '.join(RUNS)} (default: the runs of the {STEPS:,}-step schedule)")
     ap.add_argument("--continue-from", default=str(MILESTONES), metavar="DIR",
                     help="committed milestones a run without a training state continues from (default "
                          "assets/checkpoints/milestones; '' to start such runs from scratch)")
