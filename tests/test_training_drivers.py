@@ -751,3 +751,27 @@ def test_scale_budget_enlarges_only_where_the_coarse_disparity_leaves_room(tmp_p
     assert load("mc+a", checkpoint=dest / "mca_small.pt").config.scale_max_factor == 4.0
     card = (dest / "mca_small.md").read_text()
     assert card.count("## Test-time scale") == 1 and "at most 4 times narrower" in card  # replaced, once
+
+
+@pytest.mark.parametrize("end_epe, end_precision, verdict", [
+    ((2.4, 2.5), 0.50, "JOINS the recipe"),     # mean 0.1 px lower, precision equal
+    ((2.47, 2.57), 0.50, "does not join"),      # mean only 0.03 px lower: below the rule's 0.05
+    ((2.3, 2.4), 0.51, "does not join"),        # much lower mean, but a higher precision cell
+])
+def test_schedule_verdict_applies_the_longer_schedule_rule_only_at_the_schedules_end(tmp_path, capsys, monkeypatch,
+                                                                                      end_epe, end_precision,
+                                                                                      verdict):
+    import schedule_verdict as sv
+
+    for name in ("plain", "real"):
+        _scores(sv.score_files("ivf", 30000, tmp_path)[name], (2.5, 2.6), 0.50)
+        _scores(sv.score_files("ivf_40k", 38000, tmp_path)[name], (2.0, 2.1), 0.40)
+    monkeypatch.setattr(sys, "argv", ["schedule_verdict", "--results", str(tmp_path)])
+    assert sv.main() == 0
+    out = capsys.readouterr().out
+    assert "a reading, not the verdict (mean <= 2.500 and precision <= 0.500 at 40,000)" in out
+    assert "JOINS" not in out and "| ivf_40k | 38,000 | 2.000 | 2.100 |" in out
+    for name in ("plain", "real"):
+        _scores(sv.score_files("ivf_40k", 40000, tmp_path)[name], end_epe, end_precision)
+    assert sv.main() == 0
+    assert f"ivf_40k: at 40,000 (mean <= 2.500 and precision <= 0.500): {verdict}" in capsys.readouterr().out
