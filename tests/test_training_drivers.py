@@ -775,3 +775,23 @@ def test_schedule_verdict_applies_the_longer_schedule_rule_only_at_the_schedules
         _scores(sv.score_files("ivf_40k", 40000, tmp_path)[name], end_epe, end_precision)
     assert sv.main() == 0
     assert f"ivf_40k: at 40,000 (mean <= 2.500 and precision <= 0.500): {verdict}" in capsys.readouterr().out
+
+
+def test_refine_promotion_against_another_runs_stage_reads_that_stage_and_the_runs_own_schedule(tmp_path, capsys,
+                                                                                                 monkeypatch):
+    import refine_promotion as rp
+
+    assert rp.start_file("ivf_40k", "plain", tmp_path).name == "synthval_plain_step040000.json"
+    assert rp.start_file("ivf", "plain", tmp_path).name == "synthval_plain_step030000.json"
+    for name in rp.SETS:
+        _scores(rp.stage_file("ivf", name, 8000, tmp_path), (2.6, 2.7), 0.50)      # the shipped refined ivf
+        _scores(rp.stage_file("ivf_40k", name, 8000, tmp_path), (2.5, 2.6), 0.46)  # 0.04 px more precise
+        _scores(rp.start_file("ivf_40k", name, tmp_path), (2.5, 2.6), 0.40)       # its own start: more precise
+    monkeypatch.setattr(sys, "argv", ["refine_promotion", "--runs", "ivf_40k", "--results", str(tmp_path)])
+    assert rp.main() == 0
+    assert "ivf_40k: keep its 40,000-step weights" in capsys.readouterr().out
+    monkeypatch.setattr(sys, "argv", ["refine_promotion", "--runs", "ivf_40k", "--against", "ivf",
+                                      "--results", str(tmp_path)])
+    assert rp.main() == 0
+    out = capsys.readouterr().out
+    assert "| ivf | refine stage (step 8,000): the mark | 2.600 | 2.700 |" in out and "ivf_40k: PROMOTE" in out

@@ -2,13 +2,19 @@
 applied to the committed held-out synthetic scores only.
 
     .venv/bin/python tools/refine_promotion.py [--runs ivf,igev,mc,mc+a,igev_sym] [--step 8000] [--test-steps 3,4]
+        [--runs ivf_40k --against ivf]
 
-For each run it reads its start's scores (docs/results/recipe2/<run>_small/synthval_<set>_step030000.json: the
-30,000-step weights the stage started from) and the stage's (docs/results/refine_stage/<run>_small/
-synthval_<set>_step<STEP>.json; ivf's stage is recipe-ablation round 8's `ref4` run, docs/results/ablation_r8/),
+For each run it reads its start's scores (docs/results/recipe2/<run>_small/synthval_<set>_step<END>.json: the
+weights at the end of the run's schedule, 30,000 or its own in train_recipe2.SCHEDULES, the stage started from)
+and the stage's (docs/results/refine_stage/<run>_small/synthval_<set>_step<STEP>.json; ivf's stage is
+recipe-ablation round 8's `ref4` run, docs/results/ablation_r8/),
 prints the four EPE cells (plain / realistic set x k = 1 / 4), their mean and the precision cell (plain set, k = 1,
 the mean over scenes of each scene's median EPE), and the verdict: promote if the precision cell is at least
 0.03 px lower and the mean of the four cells not higher. The real scenes are never read here.
+
+With --against RUN the same rule judges each run's stage against RUN's stage instead of its own start: a run
+trained on another schedule (ivf_40k, README "A seventh run") replaces the shipped refined RUN only if its own
+stage passes against that one.
 
 With --test-steps N,M it applies the second rule of README "Recipe ablations" instead: the stage's weights run with
 `--set refine.steps=N` (scores in docs/results/refine_steps/<run>_small/synthval_<set>_stepsN.json) against the
@@ -22,18 +28,24 @@ import json
 import sys
 from pathlib import Path
 
+from train_recipe2 import SCHEDULES, STEPS
+
 RESULTS = Path(__file__).resolve().parent.parent / "docs" / "results"
-RUNS = ("ivf", "igev", "mc", "mc+a", "igev_sym")
+RUNS = ("ivf", "igev", "mc", "mc+a", "igev_sym", "ivf_40k")
 SETS = ("plain", "real")
 FACTORS = (1.0, 4.0)
-START_STEP = 30000
 MIN_GAIN = 0.03  # px the precision cell must drop by
 # runs whose stage was scored elsewhere: set -> file (ivf's stage is round 8's ref4 run itself)
 STAGE_FILES = {"ivf": {"plain": "ablation_r8/ref4_synth48.json", "real": "ablation_r8/ref4_synthreal48.json"}}
 
 
+def start_step(run: str) -> int:
+    """The step a run's stage starts from: the end of the run's schedule."""
+    return SCHEDULES.get(run, STEPS)
+
+
 def start_file(run: str, name: str, results: Path = RESULTS) -> Path:
-    return results / "recipe2" / f"{run}_small" / f"synthval_{name}_step{START_STEP:06d}.json"
+    return results / "recipe2" / f"{run}_small" / f"synthval_{name}_step{start_step(run):06d}.json"
 
 
 def stage_file(run: str, name: str, step: int, results: Path = RESULTS) -> Path:
@@ -93,9 +105,12 @@ def line(label: str, c: dict) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--runs", default=",".join(RUNS))
+    ap.add_argument("--runs", default=",".join(r for r in RUNS if r not in SCHEDULES),
+                    help=f"comma-separated of {', '.join(RUNS)} (default: the 30,000-step runs)")
     ap.add_argument("--step", type=int, default=8000, help="the stage's last step (the end of its schedule)")
     ap.add_argument("--results", type=Path, default=RESULTS)
+    ap.add_argument("--against", default=None, choices=RUNS,
+                    help="judge each run's stage against this run's stage (its shipped refined weights)")
     ap.add_argument("--test-steps", default="",
                     help="comma-separated refiner step counts tried at test time (e.g. 3,4): the second rule")
     args = ap.parse_args()
@@ -109,14 +124,20 @@ def main() -> int:
     print(header("weights"))
     verdicts = {}
     for run in runs:
-        start = cells({s: start_file(run, s, args.results) for s in SETS})
+        if args.against:
+            start = cells({s: stage_file(args.against, s, args.step, args.results) for s in SETS})
+            print(line(f"{args.against} | refine stage (step {args.step:,}): the mark", start))
+        else:
+            start = cells({s: start_file(run, s, args.results) for s in SETS})
+            print(line(f"{run} | start (step {start_step(run):,})", start))
         stage = cells({s: stage_file(run, s, args.step, args.results) for s in SETS})
-        print(line(f"{run} | start (step {START_STEP:,})", start))
         print(line(f"{run} | refine stage (step {args.step:,})", stage))
         verdicts[run] = promote(start, stage)
     print()
     for run, ok in verdicts.items():
-        print(f"{run}: {'PROMOTE' if ok else 'keep its 30,000-step weights'}")
+        keep = f"{args.against} keeps its refined weights" if args.against else \
+            f"keep its {start_step(run):,}-step weights"
+        print(f"{run}: {'PROMOTE' if ok else keep}")
     return 0
 
 
