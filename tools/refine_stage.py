@@ -4,8 +4,9 @@ tools/train_recipe2.py given its own sub-pixel refiner on the 1/4 grid, trained 
     .venv/bin/python tools/refine_stage.py --root RUNS [--steps 8000] [--runs igev,mc,mc+a,igev_sym] [--ship DIR]
 
 Each run starts from its committed weights at the end of its schedule (30,000 steps; ivf_40k's 40,000;
-train_recipe2.committed: the shipped files, igev_sym's and ivf_40k's milestones), gets `--set refine.stride=4` (ivf.nn.refine: a refiner that starts as the identity) and trains only it
-(`--train-only refiner`: the network stays exactly as committed) for --steps by its own recipe options
+train_recipe2.committed: the shipped files, igev_sym's and ivf_40k's milestones), gets `--set refine.stride=4`
+(ivf.nn.refine: a refiner that starts as the identity) and trains only it (`--train-only refiner`: the network
+stays exactly as committed) for --steps by its own recipe options
 (train_recipe2.RUNS: mc+a's inputs, igev_sym's symmetric augmentation) and round 8's shared ones: BatchNorm frozen,
 peak lr 1e-3, OneCycle over --steps, seed 0, the plain corpus in the same order for every run
 (recipe_ablation.recipe). ivf's stage is round 8's own run (recipe_ablation `ref4`: the same options, seed, data and
