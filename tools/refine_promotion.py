@@ -28,7 +28,7 @@ import json
 import sys
 from pathlib import Path
 
-from train_recipe2 import SCHEDULES, STEPS
+from schedules import SCHEDULES, STEPS
 
 RESULTS = Path(__file__).resolve().parent.parent / "docs" / "results"
 RUNS = ("ivf", "igev", "mc", "mc+a", "igev_sym", "ivf_40k")
@@ -44,8 +44,13 @@ def start_step(run: str) -> int:
     return SCHEDULES.get(run, STEPS)
 
 
+def milestone_scores(run: str, name: str, step: int, results: Path = RESULTS) -> Path:
+    """The committed held-out score of a long run's milestone (tools/train_recipe2.py keeps it there)."""
+    return results / "recipe2" / f"{run}_small" / f"synthval_{name}_step{step:06d}.json"
+
+
 def start_file(run: str, name: str, results: Path = RESULTS) -> Path:
-    return results / "recipe2" / f"{run}_small" / f"synthval_{name}_step{start_step(run):06d}.json"
+    return milestone_scores(run, name, start_step(run), results)
 
 
 def stage_file(run: str, name: str, step: int, results: Path = RESULTS) -> Path:

@@ -18,8 +18,8 @@ import re
 import sys
 from pathlib import Path
 
-from refine_promotion import RESULTS, SETS, cells, header, line
-from train_recipe2 import SCHEDULES, STEPS
+from refine_promotion import RESULTS, SETS, cells, header, line, milestone_scores
+from schedules import SCHEDULES, STEPS
 
 BASE = "ivf"      # the run the longer schedule continues (its step-20,000 weights) and is judged against
 MARGIN = 0.05     # px the mean of the four cells must drop by (ivf's last three milestones moved it 0.04-0.10)
@@ -27,7 +27,7 @@ STEP = re.compile(r"synthval_plain_step(\d{6})\.json$")
 
 
 def score_files(run: str, step: int, results: Path = RESULTS) -> dict[str, Path]:
-    return {s: results / "recipe2" / f"{run}_small" / f"synthval_{s}_step{step:06d}.json" for s in SETS}
+    return {s: milestone_scores(run, s, step, results) for s in SETS}
 
 
 def scored_steps(run: str, results: Path = RESULTS) -> list[int]:

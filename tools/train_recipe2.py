@@ -39,6 +39,7 @@ import sys
 from pathlib import Path
 
 from recipe_ablation import EXTRA_CORPORA, REAL_SYNTH
+from schedules import SCHEDULES, STEPS
 from train_small_models import (
     CORPUS,
     RESULTS,
@@ -67,9 +68,6 @@ RUNS = {
 # ivf on a longer schedule (README "Recipe ablations"): the ivf run's committed step-20,000 weights continued on a
 # 40,000-step OneCycle schedule (SCHEDULES), decided at its end against ivf's step 30,000; ivf's options otherwise
 RUNS["ivf_40k"] = RUNS["ivf"]
-STEPS = 30000  # the long runs' schedule
-# runs whose OneCycle schedule is not STEPS long; such a run trains only beside runs of the same schedule
-SCHEDULES = {"ivf_40k": 40000}
 # The runs' data by step ({root} = RUNS): from each start step on, every run reads that --data, so the five runs
 # switch at the same step and stay like for like. One phase so far: both data-switch trials (tools/data_switch_trial.py,
 # README "Where the errors lie") lost against the unchanged run, half the samples on near-surface scenes from igev's
